@@ -1,0 +1,1 @@
+"""The measured-data loop: read measurements, fit the plant, diagnose, report."""
