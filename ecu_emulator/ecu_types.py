@@ -1,0 +1,122 @@
+"""The ECU's public vocabulary: modes, optimiser states, reasons, reports.
+
+Shared by ``ecu.py`` (which produces the reports) and ``can_node.py`` (which
+puts them on the bus). The enumeration values are the DBC's value tables
+(``dbc/cng_injector.dbc``), so a report field maps to a raw signal value by
+``.value`` and nothing is translated by hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+
+class ControlMode(IntEnum):
+    """Control mode (DBC: CMD_Mode / ST_Mode)."""
+
+    OFF = 0              #: no brake pulses
+    CLOSED_LOOP_2D = 1   #: DFP in (t_p, t_b), the paper's section 5.2
+    CLOSED_LOOP_1D = 2   #: position only, width fixed (end of section 5.2)
+    TABLE_ONLY = 3       #: base values from the look-up table, no optimisation
+
+
+class OptimiserState(IntEnum):
+    """Optimiser state per stop (DBC: OptState_open / OptState_close)."""
+
+    IDLE = 0
+    PRE_INIT = 1
+    GRADIENT = 2
+    LINE_SEARCH = 3
+    CONVERGED = 4
+    REINIT = 5
+    ONE_D = 6
+    TABLE_ONLY = 7
+    OFF = 8
+    MANUAL = 9
+
+
+class ReinitReason(IntEnum):
+    """Why an optimiser was last (re)initialised (DBC: ReinitReason_open / _close)."""
+
+    NONE = 0
+    STARTUP = 1
+    SUPPLY_VOLTAGE = 2
+    GAS_PRESSURE = 3
+    COIL_TEMPERATURE = 4
+    ENGINE_SPEED = 5
+    BENCH_REQUEST = 6
+    FAULT = 7
+
+
+class UnsafePatternError(ValueError):
+    """A requested pulse pattern lies outside the safe limits (names the limit)."""
+
+
+@dataclass(frozen=True)
+class PulsePatternUs:
+    """Brake-pulse pattern of one cylinder in microseconds (section 4.2, Fig. 7).
+
+    ``t_p_o_us`` is measured from switch-on, ``t_p_c_us`` from switch-off.
+    A width of 0 means no brake pulse at that stop.
+    """
+
+    t_p_o_us: float
+    t_b_o_us: float
+    t_p_c_us: float
+    t_b_c_us: float
+
+
+@dataclass(frozen=True)
+class OperatingPointCommand:
+    """What the bench sets; ``None`` leaves a value unchanged."""
+
+    u_supply_V: float | None = None
+    p_gas_bar: float | None = None
+    coil_temp_C: float | None = None
+    engine_speed_rpm: float | None = None
+    t_inj_us: float | None = None
+
+
+@dataclass(frozen=True)
+class CylinderReport:
+    """One cylinder's result of one engine cycle."""
+
+    cylinder: int                        #: 1-based
+    pattern: PulsePatternUs              #: pattern applied in this cycle
+    w_open: float                        #: Eq. 16 energy at the opening (observer) [-]
+    w_close: float                       #: Eq. 16 energy at the closing (observer) [-]
+    w_open_true: float                   #: Eq. 15 energy from the true lift (emulator only) [-]
+    w_close_true: float
+    iteration_open: int                  #: completed line minimisations since the last reinit
+    iteration_close: int
+    state_open: OptimiserState
+    state_close: OptimiserState
+    reinit_reason_open: ReinitReason
+    reinit_reason_close: ReinitReason
+    coil_temp_est_C: float               #: Eq. 14 observer
+    impact_velocity_open_m_s: float      #: first impact at the pole (true, emulator only)
+    impact_velocity_close_m_s: float     #: first impact at the seat (true, emulator only)
+
+
+@dataclass(frozen=True)
+class EcuStatus:
+    """ECU-wide state after one engine cycle."""
+
+    mode: ControlMode
+    u_supply_meas_V: float
+    p_gas_meas_bar: float
+    engine_speed_rpm: float
+    t_inj_us: float
+    manual_override: tuple[bool, ...]    #: per cylinder
+
+
+@dataclass(frozen=True)
+class CycleReport:
+    """Everything ``Ecu.step()`` returns for one engine cycle."""
+
+    cycle: int
+    t_s: float                           #: engine time at the start of the cycle [s]
+    cylinders: tuple[CylinderReport, ...]  #: in firing order
+    status: EcuStatus
+    decisions: tuple[str, ...] = field(default=())  #: supervisor decisions taken this cycle
