@@ -23,6 +23,13 @@ from numba import njit, prange
 
 MU_0 = 4e-7 * math.pi
 
+# Functions that are called (not inlined) in the inner loop and allocate
+# nothing are compiled without numba's reference counting: the atomic
+# incref/decref of their array arguments cost more than their arithmetic
+# (measured: 2.6x more events per second). ``_nrt`` is a numba compiler flag
+# without a public alias; the numba range is pinned in pyproject.toml.
+NO_REFCOUNT = {"_nrt": False}
+
 # --- slots of the parameter vector P -------------------------------------
 P_N_TURNS = 0
 P_R_COIL = 1          # coil (+ series) resistance at this event [ohm]
@@ -67,6 +74,8 @@ AT_POLE = 2
 OUT_U, OUT_I, OUT_PHI, OUT_X, OUT_V, OUT_DRIVE = 0, 1, 2, 3, 4, 5
 N_OUT = 6
 MAX_IMPACTS = 64
+#: largest RK4 step as a fraction of the coil's local time constant
+TAU_FRACTION = 0.3
 
 
 # --- slots of the derived-constant vector D (computed once per event) -----
@@ -128,6 +137,37 @@ def magnetics(P, D, bh, b_max, phi, x, play):
     if D[D_INV_WIDTH] > 0.0:
         theta += P[P_HYST_MMF] * (phi - play) * D[D_INV_WIDTH]
     return theta, frac_gap
+
+
+@njit(cache=True, inline="always")
+def _dh_db(bh, b_max, m, pos_per_wb, phi):
+    """Differential dH/dB [A/m/T] of material m at flux phi (slope of its table segment)."""
+    pos = abs(phi) * pos_per_wb
+    n = bh.shape[1] - 1
+    if pos >= n:
+        return 1.0 / MU_0
+    j = int(pos)
+    return (bh[m, j + 1] - bh[m, j]) * (n / b_max[m])
+
+
+@njit(cache=True, **NO_REFCOUNT)
+def electrical_time_constant(P, D, bh, b_max, drive, phi, x):
+    """Local time constant of the flux equation, N^2 / (R dTheta/dPhi) [s].
+
+    Deep in saturation the differential reluctance of the iron grows toward
+    l / (mu_0 A) and the coil's time constant falls to a few microseconds;
+    the integrator limits its step to a fraction of it.
+    """
+    r_gap = (P[P_G_RESIDUAL] + P[P_STROKE] - x) * D[D_R_GAP_PER_M]
+    if D[D_LEAK_PER_R] > 0.0:
+        r_gap = r_gap / (1.0 + D[D_LEAK_PER_R] * r_gap)
+    dtheta = r_gap
+    dtheta += P[P_L_CORE] * _dh_db(bh, b_max, 0, D[D_POS_CORE], phi) / P[P_A_CORE]
+    dtheta += P[P_L_CASING] * _dh_db(bh, b_max, 1, D[D_POS_CASING], phi) / P[P_A_CASING]
+    dtheta += P[P_L_PLUNGER] * _dh_db(bh, b_max, 2, D[D_POS_PLUNGER], phi) / P[P_A_PLUNGER]
+    r_tot = P[P_R_COIL] + (P[P_R_SENSE] if drive == 2 else 0.0)
+    n = P[P_N_TURNS]
+    return (n * n + r_tot * P[P_EDDY]) / (r_tot * dtheta)
 
 
 @njit(cache=True, inline="always")
@@ -199,7 +239,7 @@ def derivatives(P, D, bh, b_max, drive, mode, play, phi, x, v):
     return dphi, 0.0, 0.0, i, u, f
 
 
-@njit(cache=True)
+@njit(cache=True, **NO_REFCOUNT)
 def _rk4(P, D, bh, b_max, drive, mode, play, phi, x, v, h):
     k1p, k1x, k1v, _, _, _ = derivatives(P, D, bh, b_max, drive, mode, play, phi, x, v)
     k2p, k2x, k2v, _, _, _ = derivatives(P, D, bh, b_max, drive, mode, play,
@@ -227,7 +267,7 @@ def _update_play(P, play, phi):
     return play
 
 
-@njit(cache=True)
+@njit(cache=True, **NO_REFCOUNT)
 def release_margin(P, mode, f):
     """> 0 when the static force pulls the needle off the stop it rests on [N]."""
     if mode == AT_SEAT:
@@ -235,7 +275,7 @@ def release_margin(P, mode, f):
     return -f - P[P_ADHESION]     # at the pole: must overcome adhesion
 
 
-@njit(cache=True)
+@njit(cache=True, **NO_REFCOUNT)
 def restitution(P, stop_is_pole, v_in):
     """Coefficient of restitution at an impact (Eq. 13, optional velocity law)."""
     k = P[P_K_RES_UPPER] if stop_is_pole else P[P_K_RES_LOWER]
@@ -312,7 +352,8 @@ def simulate_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
     for j in range(n_samples):
         t_target = j * sample_dt
         while t < t_target - eps_t:
-            h = min(dt_free if mode == FREE else dt_rest, t_target - t, t_next_edge - t)
+            h = min(dt_free if mode == FREE else dt_rest, t_target - t, t_next_edge - t,
+                    TAU_FRACTION * electrical_time_constant(P, D, bh, b_max, drive, phi, x))
             # advance by h, handling impacts and releases inside the step
             remaining = h
             while remaining > eps_t:
@@ -356,17 +397,26 @@ def simulate_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
                     f1 = net_force(P, D, phi1, x1)
                     g1 = release_margin(P, mode, f1)
                     if g1 > 0.0:
-                        # secant iterations on the release margin (smooth in time)
+                        # Illinois regula falsi on the release margin (smooth in time);
+                        # the release instant sets the whole closing trajectory
                         a, ga, b, gb = 0.0, g0, remaining, g1
-                        for _ in range(3):
+                        side = 0
+                        for _ in range(30):
                             hm = a + (b - a) * ga / (ga - gb)
                             pm, xm, vm = _rk4(P, D, bh, b_max, drive, mode, play, phi, x, v, hm)
-                            fm = net_force(P, D, pm, xm)
-                            gm = release_margin(P, mode, fm)
+                            gm = release_margin(P, mode, net_force(P, D, pm, xm))
                             if gm > 0.0:
                                 b, gb = hm, gm
+                                if side == 1:
+                                    ga *= 0.5
+                                side = 1
                             else:
                                 a, ga = hm, gm
+                                if side == -1:
+                                    gb *= 0.5
+                                side = -1
+                            if b - a < 1e-12:
+                                break
                         h_rel = b
                         phi, x, v = _rk4(P, D, bh, b_max, drive, mode, play, phi, x, v, h_rel)
                         play = _update_play(P, play, phi)

@@ -76,8 +76,8 @@ class BHCurve:
         h = np.where(over, self._inverse[-1] + (mag - self.b_max_T) / MU_0, h)
         return np.sign(b) * h
 
-    def coenergy_density(self, b_T: float) -> float:
-        """Stored energy density integral of H dB from 0 to |B| [J/m^3]."""
+    def energy_density(self, b_T: float) -> float:
+        """Stored magnetic energy density, the integral of H dB from 0 to |B| [J/m^3]."""
         mag = abs(float(b_T))
         n = 2001
         bb = np.linspace(0.0, mag, n)
