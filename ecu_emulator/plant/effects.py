@@ -71,7 +71,7 @@ class FluxLeakage(Effect):
     name: ClassVar[str] = "flux_leakage"
     unit: ClassVar[str] = "-"
     summary: ClassVar[str] = "flux that bypasses the air gap and makes no force"
-    typical: ClassVar[tuple[float, float]] = (0.1, 1.0)
+    typical: ClassVar[tuple[float, float]] = (0.1, 0.5)
 
     def apply(self, p: np.ndarray) -> None:
         p[k.P_LEAK] = self.strength

@@ -20,7 +20,7 @@ from .parameters import InjectorParameters, OperatingPoint
 
 SAMPLE_RATE_HZ = 100e3      #: acquisition rate of the paper's FPGA board (section 6)
 DT_FREE_S = 5e-6            #: RK4 step while the needle moves (accuracy: see tests/test_plant_accuracy.py)
-DT_REST_S = 10e-6           #: RK4 step while it rests at a stop (only the smooth flux equation)
+DT_REST_S = 5e-6            #: RK4 step while it rests at a stop (only the smooth flux equation)
 
 
 @dataclass(frozen=True)
