@@ -97,6 +97,9 @@ class CylinderReport:
     coil_temp_est_C: float               #: Eq. 14 observer
     impact_velocity_open_m_s: float      #: first impact at the pole (true, emulator only)
     impact_velocity_close_m_s: float     #: first impact at the seat (true, emulator only)
+    rebound_open_m: float = float("nan")   #: largest rebound off the pole after its first impact (true, emulator only) [m]
+    rebound_close_m: float = float("nan")  #: largest rebound off the seat after its first impact (true, emulator only) [m]
+    coil_temp_true_C: float = float("nan")  #: the plant's coil temperature (emulator only) [deg C]
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,7 @@ class EcuStatus:
     engine_speed_rpm: float
     t_inj_us: float
     manual_override: tuple[bool, ...]    #: per cylinder
+    safe_state: bool = False             #: Ecu.enter_safe_state active (table-only, optimisers frozen)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,702 @@
+"""Observers of the controller: coil temperature (Eq. 14) and needle position.
+
+Both work on a :class:`~ecu_emulator.controller.acquisition.SampledEvent`
+only (sampled coil voltage and current, sampled supply voltage, and the
+switching times the controller commanded); neither reads the plant's lift or
+flux.
+
+Position observer (sections 2.1 and 3.1, Eqs. 2 and 7):
+
+0. Auto-zero (:class:`AutoZero`): the coil channels' offsets are measured
+   on the idle coil before each switch-on and removed.
+1. Flux from Eq. 2, ``N Phi(t) = integral of (u - R i) dt``, with ``R`` the
+   coil resistance at the Eq. 14 temperature estimate
+   (``CoilParameters.resistance_ohm``). Quadrature: a 4-point (cubic) rule
+   inside each piece between commanded switching edges; an interval with an
+   edge is split at the edge (the controller knows the edge times exactly
+   because it generates them) and each side is extrapolated from its own
+   piece. Across an edge while the needle rests at the pole (the switch-off
+   edge) the saturated iron lets the current halve within microseconds;
+   there the flux change comes from the magnetic model at x = stroke.
+2. Drift correction with known states, what an FPGA can do after each
+   event: the flux is 0 at switch-on; at the end of the record the needle
+   rests on its seat, so the flux must equal the model's flux at x = 0 for
+   the measured current; and when the current has settled before switch-off
+   with the needle open, the flux must equal the model's flux at x =
+   stroke (the steady state that Eq. 14 also uses). With both anchors two
+   error terms are removed (``drift_model="two-term"``): a scale error of
+   the flux (gain of the voltage channel) and a resistance error, which
+   integrates as ``dR Q(t)`` with ``Q`` the charge (a wrong temperature
+   estimate). With the end anchor only: the resistance term alone. A plain
+   linear drift (``"time"``) is available for comparison; the brief's
+   "remove linear drift" is exact for an offset, which the auto-zero
+   already removed.
+3. Lift from flux and current through the controller's own model of the
+   magnetic circuit (:class:`MagneticModel`, nominal parameters): Eq. 7,
+   ``N i = Phi (R_gap(g) + R_iron(Phi))`` with ``R_gap = g / (mu_0 A_gap)``
+   (Eq. 6), is linear in the gap reluctance, so it is solved for the gap in
+   closed form (no iteration needed), ``g = mu_0 A_gap (N i -
+   Theta_iron(Phi)) / Phi`` with ``Theta_iron`` the iron MMF of Eqs. 3-5
+   from the B-H curves (Eq. 1); ``x = g_residual + stroke - g``, clipped to
+   ``[0, stroke]``.
+4. Where the current (hence the flux) is nearly zero the gap is unobservable
+   (0/0). The paper's sense stage keeps a current flowing while the valve
+   closes; samples below ``i_min_A`` are filled from their observable
+   neighbours (and 0 = on the seat before the current first rises).
+
+Where the iron saturates (at the pole with more than ~1.5 A) the gap is
+weakly observable: 15 nWb of flux is then 1 um of lift, which is why the
+quadrature and the drift terms above matter.
+
+The bouncing energy of Eq. 16 is then
+:func:`ecu_emulator.plant.energy.bouncing_energy` of the reconstructed lift,
+the same function and window as Eq. 15 uses for the true lift.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..plant.energy import EnergyWindow, bouncing_energy
+from ..plant.materials import MU_0
+from ..plant.parameters import CoilParameters, InjectorParameters, default_injector
+from ..plant.temperature import coil_temperature_C
+from .acquisition import SampledEvent
+
+__all__ = ["MagneticModel", "ObserverConfig", "PositionObserver", "Reconstruction",
+           "SteadyState", "TemperatureObserver", "TemperatureObserverConfig", "find_steady_state",
+           "lift_error_stats", "AutoZero",
+           "MotionOnset", "ONSET_THRESHOLD", "motion_onset"]
+
+
+# --------------------------------------------------------------------------
+# The controller's model of the magnetic circuit (Eqs. 1, 3-7)
+# --------------------------------------------------------------------------
+
+class MagneticModel:
+    """Static magnetic circuit of the nominal injector, vectorised (Eqs. 1, 3-7).
+
+    Built from nominal parameters (the controller does not know a cylinder's
+    scatter). Flux ``phi`` [Wb] is the core flux per turn, as in the plant.
+    The iron MMF ``Theta_iron(phi)`` (Eqs. 1, 3-5) is tabulated once on a
+    dense uniform flux grid (as the FPGA would hold it in a ROM): one linear
+    interpolation per sample instead of three B-H look-ups.
+    """
+
+    #: Points of the iron-MMF table (uniform in flux, 0 .. phi_max).
+    TABLE_POINTS = 8192
+
+    def __init__(self, params: InjectorParameters | None = None) -> None:
+        params = params or default_injector()
+        m = params.magnetic
+        self.n_turns = params.coil.n_turns
+        self.stroke_m = params.mechanics.stroke_m
+        self.g_residual_m = m.g_residual_m
+        self.a_gap_m2 = m.a_gap_m2
+        self._r_gap_per_m = 1.0 / (MU_0 * m.a_gap_m2)
+        iron = ((m.core, m.l_core_m, m.a_core_m2),          # Eq. 3
+                (m.casing, m.l_casing_m, m.a_casing_m2),    # Eq. 4
+                (m.plunger, m.l_plunger_m, m.a_plunger_m2))  # Eq. 5
+        # Up to 2.5 T in the narrowest section: far beyond any working flux.
+        self._phi_max = 2.5 * min(a for _, _, a in iron)
+        self._phi_grid = np.linspace(0.0, self._phi_max, self.TABLE_POINTS)
+        self._theta_grid = sum(length * curve.h_of_b(self._phi_grid / area)
+                               for curve, length, area in iron)
+        # Beyond the table every material is saturated: dB/dH = mu_0.
+        self._slope_end = sum(length / (MU_0 * area) for _, length, area in iron)
+
+    def gap_m(self, lift_m: np.ndarray | float) -> np.ndarray:
+        """Air gap [m] at lift [m] (DESIGN.md: g = g_residual + stroke - x)."""
+        return self.g_residual_m + self.stroke_m - np.asarray(lift_m, float)
+
+    def iron_mmf_A(self, phi_Wb: np.ndarray | float) -> np.ndarray:
+        """MMF [A] across core, casing and plunger at flux ``phi`` (Eqs. 1, 3-5); odd."""
+        phi = np.asarray(phi_Wb, float)
+        mag = np.abs(phi)
+        theta = np.interp(mag, self._phi_grid, self._theta_grid)
+        over = mag > self._phi_max
+        if np.any(over):
+            theta = np.where(over, self._theta_grid[-1] + (mag - self._phi_max) * self._slope_end,
+                             theta)
+        return np.sign(phi) * theta
+
+    def current_A(self, phi_Wb: np.ndarray | float, lift_m: np.ndarray | float) -> np.ndarray:
+        """Coil current [A] at flux [Wb] and lift [m] (Eq. 7)."""
+        phi = np.asarray(phi_Wb, float)
+        theta = phi * self.gap_m(lift_m) * self._r_gap_per_m + self.iron_mmf_A(phi)
+        return theta / self.n_turns
+
+    def flux_Wb(self, i_A: np.ndarray | float, lift_m: np.ndarray | float,
+                iterations: int = 50) -> np.ndarray:
+        """Flux [Wb] at current [A] and lift [m]: Eq. 7 solved for the flux.
+
+        The MMF is strictly increasing in the flux. For one lift (scalar) the
+        MMF table at that gap is inverted by interpolation; for an array of
+        lifts, a vectorised bisection on ``[0, N i / R_gap]`` (the iron only
+        adds MMF). Odd in i.
+        """
+        i = np.asarray(i_A, float)
+        if np.ndim(lift_m) == 0:
+            theta = self._phi_grid * (float(self.gap_m(lift_m)) * self._r_gap_per_m) \
+                + self._theta_grid
+            mmf = self.n_turns * np.abs(i)
+            phi = np.interp(mmf, theta, self._phi_grid)
+            over = mmf > theta[-1]
+            if np.any(over):
+                slope = float(self.gap_m(lift_m)) * self._r_gap_per_m + self._slope_end
+                phi = np.where(over, self._phi_max + (mmf - theta[-1]) / slope, phi)
+            return np.sign(i) * phi
+        x = np.broadcast_to(np.asarray(lift_m, float), i.shape)
+        sign = np.sign(i)
+        mag = np.abs(i)
+        lo = np.zeros_like(mag)
+        hi = self.n_turns * mag / (self.gap_m(x) * self._r_gap_per_m)
+        for _ in range(iterations):
+            mid = 0.5 * (lo + hi)
+            too_much = self.current_A(mid, x) > mag
+            hi = np.where(too_much, mid, hi)
+            lo = np.where(too_much, lo, mid)
+        return sign * 0.5 * (lo + hi)
+
+    def lift_m(self, phi_Wb: np.ndarray, i_A: np.ndarray) -> np.ndarray:
+        """Lift [m] from flux [Wb] and current [A]: Eq. 7 solved for the gap.
+
+        Not clipped and undefined where ``phi`` is 0 (callers mask those).
+        """
+        phi = np.asarray(phi_Wb, float)
+        i = np.asarray(i_A, float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gap = (self.n_turns * i - self.iron_mmf_A(phi)) / (phi * self._r_gap_per_m)
+        return self.g_residual_m + self.stroke_m - gap
+
+
+# --------------------------------------------------------------------------
+# Steady state before switch-off (shared by Eq. 14 and the drift correction)
+# --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SteadyState:
+    """The settled current before switch-off: window [s], mean current [A],
+    mean supply voltage [V] (supply channel), mean coil voltage [V] (coil
+    channel: the coil is switched to the battery then), and the current's
+    change over the window [A]."""
+
+    t_start_s: float
+    t_end_s: float
+    i_A: float
+    u_supply_V: float
+    u_coil_V: float
+    di_A: float
+
+
+class AutoZero:
+    """Offsets of one cylinder's coil-voltage and coil-current channels from
+    the pre-trigger samples of the idle coil (true value 0), averaged over
+    events: the offsets drift with temperature over minutes, while one
+    event's 50 samples leave a few mV of noise on the voltage offset, which
+    the flux integral turns into a drift of ~0.1 uWb per record.
+
+    ``n_max`` [events]: running mean up to this many events, then an
+    exponential average with the same weight (tracks slow drift).
+    """
+
+    def __init__(self, n_max: int = 32) -> None:
+        if n_max < 1:
+            raise ValueError("n_max must be >= 1")
+        self.n_max = n_max
+        self.n = 0
+        self.offset_u_V = 0.0
+        self.offset_i_A = 0.0
+
+    def apply(self, event: SampledEvent) -> SampledEvent:
+        """Update the offsets with this event's pre-trigger samples and
+        return the event with them removed (pre-trigger samples dropped)."""
+        if event.i_coil_zero_A.size:
+            self.n = min(self.n + 1, self.n_max)
+            w = 1.0 / self.n
+            self.offset_u_V += w * (float(np.mean(event.u_coil_zero_V)) - self.offset_u_V)
+            self.offset_i_A += w * (float(np.mean(event.i_coil_zero_A)) - self.offset_i_A)
+        if self.n == 0:
+            return event
+        return dataclasses.replace(
+            event, u_coil_V=event.u_coil_V - self.offset_u_V,
+            i_coil_A=event.i_coil_A - self.offset_i_A,
+            u_coil_zero_V=np.zeros(0), i_coil_zero_A=np.zeros(0))
+
+
+def find_steady_state(event: SampledEvent, t_window_s: float, t_guard_s: float,
+                      max_rel_change: float) -> SteadyState | None:
+    """The window ``[t_inj - t_guard - t_window, t_inj - t_guard]`` if the
+    current is settled there: no commanded edge inside, and the change of the
+    current across the window (difference of the means of its two halves,
+    which averages the noise) below ``max_rel_change`` of its mean."""
+    t1 = event.t_inj_s - t_guard_s
+    t0 = t1 - t_window_s
+    if t0 <= 0.0:
+        return None
+    if any(t0 - t_guard_s < e < t1 + t_guard_s for e in event.edges_s[1:]
+           if abs(e - event.t_inj_s) > 1e-12):
+        return None
+    sel = (event.t_s >= t0) & (event.t_s <= t1)
+    if np.count_nonzero(sel) < 8:
+        return None
+    i = event.i_coil_A[sel]
+    half = i.size // 2
+    di = float(np.mean(i[half:]) - np.mean(i[:half]))
+    i_mean = float(np.mean(i))
+    if not i_mean > 0 or abs(di) > max_rel_change * i_mean:
+        return None
+    return SteadyState(t0, t1, i_mean, float(np.mean(event.u_supply_V[sel])),
+                       float(np.mean(event.u_coil_V[sel])), di)
+
+
+# --------------------------------------------------------------------------
+# Coil temperature observer (Eq. 14)
+# --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TemperatureObserverConfig:
+    """Tuning of the Eq. 14 observer (engineering assumptions).
+
+    - ``t_window_s``: 0.5 ms of settled current before switch-off (at 12 V
+      the current settles ~2.4 ms after switch-on; a 4.5 ms pulse leaves 2 ms).
+    - ``t_guard_s``: 50 us kept clear of the switch-off edge.
+    - ``max_rel_change``: settled if the current changes < 0.5 % across the
+      window (the L/R tail is then < 0.2 K of temperature).
+    - ``smoothing``: first-order filter weight per event: the coil's thermal
+      time constant is tens of seconds (hundreds of cycles), so averaging
+      over a few events costs no tracking and halves the noise.
+    - ``voltage_channel``: where ``u_batt,ss`` is read. ``"coil"``: the coil
+      voltage channel while the coil is switched to the battery (the
+      voltage at the coil, the same channel the flux integral uses, so the
+      two channels' gain errors cannot make ``u - R i`` drift at the steady
+      state); ``"supply"``: the battery channel, literally Eq. 14.
+    """
+
+    t_window_s: float = 0.5e-3
+    t_guard_s: float = 50e-6
+    max_rel_change: float = 5e-3
+    smoothing: float = 0.5
+    voltage_channel: str = "coil"
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.smoothing <= 1.0:
+            raise ValueError("smoothing must be in (0, 1]")
+        if self.voltage_channel not in ("coil", "supply"):
+            raise ValueError("voltage_channel must be 'coil' or 'supply'")
+
+
+class TemperatureObserver:
+    """Coil temperature from the steady supply voltage and current (Eq. 14).
+
+    ``theta = k_cu u_batt,ss / i_c,ss`` with the nominal coil's ``k_cu``
+    (``ecu_emulator.plant.temperature``). With a coil whose resistance is off
+    nominal the estimate is off by the same "equivalent temperature", but
+    ``resistance_ohm`` (the nominal law at the estimate) is then exactly the
+    measured ``u/i``, which is what the flux observer and the table need.
+    ``bias_C`` adds a deliberate error (for the observer-error benchmark).
+    """
+
+    def __init__(self, coil: CoilParameters | None = None,
+                 config: TemperatureObserverConfig | None = None,
+                 initial_C: float = 20.0, bias_C: float = 0.0) -> None:
+        self.coil = coil or CoilParameters()
+        self.config = config or TemperatureObserverConfig()
+        self._estimate = float(initial_C)
+        self.bias_C = float(bias_C)
+        self.n_updates = 0
+        self.last_steady: SteadyState | None = None
+
+    @property
+    def estimate_C(self) -> float:
+        """Current estimate [deg C] (including ``bias_C``)."""
+        return self._estimate + self.bias_C
+
+    @property
+    def resistance_ohm(self) -> float:
+        """Coil resistance [ohm] at the estimate (nominal copper law)."""
+        return self.coil.resistance_ohm(self.estimate_C)
+
+    def reset(self, initial_C: float) -> None:
+        """Forget the history and start from ``initial_C`` [deg C]."""
+        self._estimate = float(initial_C)
+        self.n_updates = 0
+
+    def update(self, event: SampledEvent) -> float | None:
+        """Update from one event; returns this event's raw Eq. 14 value
+        [deg C] or None when the current had not settled (estimate kept)."""
+        c = self.config
+        ss = find_steady_state(event, c.t_window_s, c.t_guard_s, c.max_rel_change)
+        self.last_steady = ss
+        if ss is None:
+            return None
+        u_ss = ss.u_coil_V if c.voltage_channel == "coil" else ss.u_supply_V
+        theta = coil_temperature_C(u_ss, ss.i_A, self.coil)               # Eq. 14
+        a = 1.0 if self.n_updates == 0 else c.smoothing
+        self._estimate += a * (theta - self._estimate)
+        self.n_updates += 1
+        return theta
+
+
+# --------------------------------------------------------------------------
+# Position observer
+# --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    """Tuning of the position observer (engineering assumptions).
+
+    - ``i_min_A``: below 30 mA (2.5 % of the pull-in current) the gap is not
+      observable: the flux is then a few uWb and 0.1 uWb of error is tens of
+      um of lift. The sense stage's ~80 mA stays above it.
+    - ``t_end_avg_s``: the end state is averaged over the last 0.3 ms of the
+      record (30 samples: noise / 5.5), where the needle rests on its seat.
+    - ``drift_model``: ``"two-term"`` (default: flux scale and resistance
+      error through both anchors, see the module docstring); ``"charge"``
+      or ``"time"``: each anchor's error spread back to the previous anchor
+      in proportion to the charge (exact for a resistance error) or to the
+      time (exact for an offset). Without the open anchor, two-term falls
+      back to ``"charge"``.
+    - ``use_open_state``: also anchor at the open steady state before
+      switch-off (flux = model flux at x = stroke). Without it the
+      correction is one piece from switch-on to the end of the record.
+    - ``smoothing``: filter current and flux (5-tap binomial) before Eq. 7.
+      Off by default: it halves the lift noise on the seat but rounds the
+      sharp lift peak of an impact, and the energy window opens at the first
+      arrival within 2 % of the stroke, so a peak estimated 2 % low moves
+      the window (and W) a lot.
+    - ``rest_tolerance``: the needle counts as resting at the pole across a
+      commanded edge when the preliminary estimate stays within this
+      fraction of the stroke of it for the 4 samples before the edge (at
+      the steady state it is exactly at the stroke, clipped).
+    - ``t_window_s``, ``t_guard_s``, ``max_rel_change``: the open steady
+      state (as for Eq. 14); ``open_fraction``: the preliminary estimate
+      must put the needle beyond this fraction of the stroke there.
+    """
+
+    i_min_A: float = 0.03
+    t_end_avg_s: float = 0.3e-3
+    drift_model: str = "two-term"
+    use_open_state: bool = True
+    smoothing: bool = False
+    rest_tolerance: float = 0.005
+    t_window_s: float = 0.5e-3
+    t_guard_s: float = 50e-6
+    max_rel_change: float = 5e-3
+    open_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.drift_model not in ("charge", "time", "two-term"):
+            raise ValueError(f"drift_model {self.drift_model!r} is not 'charge', 'time' "
+                             "or 'two-term'")
+        if not self.i_min_A > 0:
+            raise ValueError("i_min_A must be > 0")
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """Result of one event: reconstructed flux [Wb] and lift [m] per sample,
+    the observable mask, and the drift correction applied: the anchor times
+    [s] (after switch-on) and the flux errors found there [Wb]."""
+
+    t_s: np.ndarray
+    flux_Wb: np.ndarray
+    lift_m: np.ndarray
+    observable: np.ndarray
+    stroke_m: float
+    t_off_s: float
+    r_used_ohm: float
+    anchors_s: tuple[float, ...]
+    anchor_errors_Wb: tuple[float, ...]
+    drift_model: str
+    steady: SteadyState | None = field(default=None)
+
+    def bouncing_energy(self, stop: str, window: EnergyWindow | None = None) -> float:
+        """Eq. 16 from the reconstructed lift, same function and window as Eq. 15."""
+        return bouncing_energy(self.t_s, self.lift_m, self.stroke_m, self.t_off_s, stop,
+                               window or EnergyWindow())
+
+
+def _increments(t: np.ndarray, y: np.ndarray, edges: tuple[float, ...]) -> np.ndarray:
+    """Integral of sampled y over each sample interval [t_k, t_k+1].
+
+    ``y`` is smooth between the commanded edges and jumps at them (the
+    sample at an edge time already shows the state after the edge). Inside
+    a piece between edges: the 4-point rule ``dt/24 (-y0 + 13 y1 + 13 y2 -
+    y3)`` (exact for cubics), 3-point rules at the ends of a piece. An
+    interval that contains an edge is split there and each side integrated
+    with its own piece's samples, extrapolated linearly to the edge time.
+    """
+    n = t.size
+    dt = np.diff(t)
+    inc = 0.5 * (y[:-1] + y[1:]) * dt
+    cuts = _edge_intervals(t, edges)
+    starts = [0] + [j + 1 for j, _ in cuts] + [n]
+    for a, b in zip(starts[:-1], starts[1:]):
+        # Piece: samples a .. b-1, intervals a .. b-2.
+        m = b - a
+        if m >= 4:
+            k = np.arange(a + 1, b - 2)
+            inc[k] = dt[k] / 24.0 * (-y[k - 1] + 13 * y[k] + 13 * y[k + 1] - y[k + 2])
+        if m >= 3:
+            inc[a] = dt[a] / 12.0 * (5 * y[a] + 8 * y[a + 1] - y[a + 2])
+            k = b - 2
+            inc[k] = dt[k] / 12.0 * (-y[k - 1] + 8 * y[k] + 5 * y[k + 1])
+    for j, e_idx in cuts:
+        te = edges[e_idx]
+        left, right = te - t[j], t[j + 1] - te
+        y_l = y[j] + (y[j] - y[j - 1]) * left / dt[j - 1] if j >= 1 else y[j]
+        y_r = (y[j + 1] + (y[j + 1] - y[j + 2]) * right / dt[j + 1]) if j + 2 < n else y[j + 1]
+        inc[j] = 0.5 * (y[j] + y_l) * left + 0.5 * (y_r + y[j + 1]) * right
+    return inc
+
+
+def _edge_intervals(t: np.ndarray, edges: tuple[float, ...]) -> list[tuple[int, int]]:
+    """(sample interval j with t[j] < edge <= t[j+1], edge index) for each edge in the record."""
+    out = []
+    for n, e in enumerate(edges):
+        if e <= t[0] or e > t[-1]:
+            continue
+        j = int(np.searchsorted(t, e, side="left")) - 1
+        if 0 <= j < t.size - 1:
+            out.append((j, n))
+    return out
+
+
+def _cumulative(inc: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(inc)])
+
+
+def _smooth(y: np.ndarray, breaks: list[int]) -> np.ndarray:
+    """Zero-phase 5-tap binomial filter [1 4 6 4 1]/16 (noise x 0.52, -3 dB at
+    ~19 kHz at 100 kHz sampling: the bounces, > 0.1 ms, pass), applied
+    separately on each piece between commanded edges (a sample index in
+    ``breaks`` starts a new piece). The two samples at each end of a piece
+    stay raw: right after an edge the current can halve within a sample
+    period, and a filter there would mix states that Eq. 7 must not mix."""
+    out = np.array(y, float)
+    bounds = [0] + sorted(b for b in set(breaks) if 0 < b < y.size) + [y.size]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b - a > 4:
+            seg = y[a:b]
+            out[a + 2:b - 2] = (seg[:-4] + 4 * seg[1:-3] + 6 * seg[2:-2] + 4 * seg[3:-1]
+                                + seg[4:]) / 16.0
+    return out
+
+
+class PositionObserver:
+    """Needle position from coil voltage and current (see the module docstring)."""
+
+    def __init__(self, params: InjectorParameters | None = None,
+                 config: ObserverConfig | None = None) -> None:
+        self.params = params or default_injector()
+        self.config = config or ObserverConfig()
+        self.model = MagneticModel(self.params)
+
+    def reconstruct(self, event: SampledEvent, r_coil_ohm: float) -> Reconstruction:
+        """Reconstruct flux and lift of one event with coil resistance ``r_coil_ohm`` [ohm]."""
+        c = self.config
+        model = self.model
+        stroke = model.stroke_m
+        t, u, i = event.t_s, event.u_coil_V, event.i_coil_A
+        n = model.n_turns
+        edges = tuple(e for e in event.edges_s if e > 0.0)
+        inc = _increments(t, u - r_coil_ohm * i, edges) / n                  # Eq. 2
+        q = _cumulative(_increments(t, i, edges))                            # charge [A s]
+        breaks = [j + 1 for j, _ in _edge_intervals(t, edges)]
+        i_f = _smooth(i, breaks) if c.smoothing else i
+
+        # End state: on the seat, flux = model flux at x = 0 for the measured current.
+        end = t >= t[-1] - c.t_end_avg_s
+        i_end = float(np.mean(i[end]))
+        phi_end_model = float(model.flux_Wb(i_end, 0.0))
+        t_end = float(np.mean(t[end]))
+        q_end = float(np.mean(q[end]))
+
+        # A preliminary estimate, corrected for a resistance error only (the
+        # dominant drift: Eq. 14's temperature drives R), tells where the
+        # needle rests at the pole. Across a commanded edge there, the
+        # integrand jumps and, with the iron saturated (small incremental
+        # inductance), the current falls by half within microseconds, which
+        # no 10 us quadrature follows; with the needle at rest the flux is a
+        # function of the current alone, so the flux change across the edge
+        # comes from the model instead. (On the seat the iron is not
+        # saturated, the transient is slow and the quadrature is better than
+        # a model that assumes rest.)
+        phi_raw = _cumulative(inc)
+        e_end = float(np.mean(phi_raw[end])) - phi_end_model
+        q_scale = q / q_end if q_end > 0 else t / t_end
+        x_pre = np.clip(model.lift_m(phi_raw - e_end * q_scale, i_f), 0.0, stroke)
+        tol = c.rest_tolerance * stroke
+        changed = False
+        for j, _ in _edge_intervals(t, edges):
+            # Samples <= j precede the edge; the fast part of the transient
+            # lies in the interval that starts at the edge, so the model
+            # bridges two intervals, from sample j to sample j + 2. Raw
+            # currents: a filter would smear the fast fall.
+            if j < 3 or j + 2 >= t.size:
+                continue
+            if np.all(stroke - x_pre[j - 3:j + 1] <= tol) and abs(i[j]) >= c.i_min_A:
+                inc[j:j + 2] = np.diff(model.flux_Wb(i[j:j + 3], stroke))
+                changed = True
+        if changed:
+            phi_raw = _cumulative(inc)
+            e_end = float(np.mean(phi_raw[end])) - phi_end_model
+            x_pre = np.clip(model.lift_m(phi_raw - e_end * q_scale, i_f), 0.0, stroke)
+
+        # Anchors: known flux errors at known times (0 at switch-on, the
+        # open steady state if any, the end state), and between them the
+        # correction follows the drift basis.
+        anchors_t = [0.0]
+        anchors_w = [0.0]
+        anchors_e = [0.0]
+        basis = t if c.drift_model == "time" else q
+        steady = find_steady_state(event, c.t_window_s, c.t_guard_s, c.max_rel_change)
+        if steady is not None and c.use_open_state:
+            ss = (t >= steady.t_start_s) & (t <= steady.t_end_s)
+            # Open (not stuck on the seat, e.g. at too low a supply)? The
+            # preliminary estimate tells.
+            if float(np.median(x_pre[ss])) > c.open_fraction * stroke:
+                phi_open = float(model.flux_Wb(steady.i_A, stroke))
+                anchors_t.append(float(np.mean(t[ss])))
+                anchors_w.append(float(np.mean(basis[ss])))
+                anchors_e.append(float(np.mean(phi_raw[ss])) - phi_open)
+        anchors_t.append(t_end)
+        anchors_w.append(float(np.mean(basis[end])))
+        anchors_e.append(e_end)
+        if c.drift_model == "two-term" and len(anchors_t) == 3:
+            # Two error terms through the two anchors: a scale error of the
+            # flux (gain of the voltage channel) and a charge-proportional
+            # one (resistance error). Offsets are gone with the auto-zero.
+            ss = (t >= steady.t_start_s) & (t <= steady.t_end_s)
+            m = np.array([[float(np.mean(phi_raw[ss])), float(np.mean(q[ss]))],
+                          [float(np.mean(phi_raw[end])), float(np.mean(q[end]))]])
+            coef = np.linalg.solve(m, np.array(anchors_e[1:]))
+            corr = coef[0] * phi_raw + coef[1] * q
+            mode = "two-term"
+        else:
+            corr = _piecewise_correction(basis, t, anchors_t, anchors_w, anchors_e)
+            mode = f"{c.drift_model}-{len(anchors_t) - 1}"
+        phi = phi_raw - corr
+
+        x = model.lift_m(_smooth(phi, breaks) if c.smoothing else phi, i_f)
+        observable = (np.abs(i_f) >= c.i_min_A) & (phi > 0.0) & np.isfinite(x)
+        x = _fill_unobservable(t, x, observable)
+        x = np.clip(x, 0.0, stroke)
+        return Reconstruction(t_s=t, flux_Wb=phi, lift_m=x, observable=observable,
+                              stroke_m=stroke, t_off_s=event.t_off_s,
+                              r_used_ohm=float(r_coil_ohm), anchors_s=tuple(anchors_t[1:]),
+                              anchor_errors_Wb=tuple(anchors_e[1:]), drift_model=mode,
+                              steady=steady)
+
+
+def _piecewise_correction(basis: np.ndarray, t: np.ndarray, anchors_t: list[float],
+                          anchors_w: list[float], anchors_e: list[float]) -> np.ndarray:
+    """Flux correction [Wb] through the anchor errors, interpolated between
+    anchors along ``basis`` (charge or time, increasing), extrapolated with
+    the last piece's slope beyond the last anchor."""
+    corr = np.zeros_like(t)
+    for k in range(1, len(anchors_t)):
+        t0, t1 = anchors_t[k - 1], anchors_t[k]
+        w0, w1 = anchors_w[k - 1], anchors_w[k]
+        e0, e1 = anchors_e[k - 1], anchors_e[k]
+        sel = (t > t0) & (t <= t1) if k < len(anchors_t) - 1 else t > t0
+        if w1 - w0 > 0:
+            corr[sel] = e0 + (e1 - e0) * (basis[sel] - w0) / (w1 - w0)
+        else:
+            corr[sel] = e1
+    return corr
+
+
+def _fill_unobservable(t: np.ndarray, x: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Fill masked samples: 0 (on the seat) before the first observable one,
+    linear between observable neighbours, last value held at the end."""
+    if ok.all():
+        return x
+    out = np.array(x, float)
+    idx = np.nonzero(ok)[0]
+    if idx.size == 0:
+        return np.zeros_like(out)
+    first = idx[0]
+    out[:first] = 0.0
+    bad = ~ok
+    bad[:first] = False
+    if bad.any():
+        out[bad] = np.interp(t[bad], t[idx], x[idx])
+    return out
+
+
+@dataclass(frozen=True)
+class MotionOnset:
+    """When the needle starts to move [s]: ``lift_off_s`` from switch-on (it
+    leaves the seat), ``release_s`` from switch-off (it leaves the pole);
+    None when not seen. Threshold: ``ONSET_THRESHOLD`` of the stroke."""
+
+    lift_off_s: float | None
+    release_s: float | None
+
+
+#: Fraction of the stroke that counts as "moved" for the motion onset: 10 um
+#: of 300 um, well above the observer's noise on the seat (~1 um) and where
+#: the iron is not yet saturated (the estimate is good there).
+ONSET_THRESHOLD = 1.0 / 30.0
+
+
+def motion_onset(t_s: np.ndarray, lift_m: np.ndarray, stroke_m: float,
+                 t_off_s: float) -> MotionOnset:
+    """Motion onsets of one event from a (true or reconstructed) lift.
+
+    Lift-off: the needle's last upward crossing of ``ONSET_THRESHOLD``
+    stroke before it first passes half the stroke (after switch-on); release:
+    its last downward crossing of ``(1 - ONSET_THRESHOLD)`` stroke before it
+    first falls below half the stroke (after switch-off, and only if it was
+    open at switch-off). Walking back from the half-stroke passage ignores a
+    noisy sample near the seat at low current, where the estimate is poor;
+    the crossing time is linear between samples. None when the needle never
+    gets there. The base-value table stores brake positions after these
+    onsets (scripts/calibrate_lut.py)."""
+    t = np.asarray(t_s, float)
+    x = np.asarray(lift_m, float)
+    level = ONSET_THRESHOLD * stroke_m
+    half = 0.5 * stroke_m
+    k_off = int(np.searchsorted(t, t_off_s))
+
+    def crossing(j0: int, j1: int, y: np.ndarray) -> float | None:
+        """Last crossing of y from <= 0 to > 0 at or before j1 (after j0)."""
+        below = np.nonzero(y[j0:j1 + 1] <= 0.0)[0]
+        if below.size == 0:
+            return None
+        j = j0 + int(below[-1])
+        if j + 1 > j1:
+            return None
+        y0, y1 = y[j], y[j + 1]
+        frac = -y0 / (y1 - y0) if y1 != y0 else 0.0
+        return float(t[j] + frac * (t[j + 1] - t[j]))
+
+    lift_off = None
+    up = np.nonzero(x[:k_off] > half)[0]
+    if up.size:
+        lift_off = crossing(0, int(up[0]), x - level)
+    release = None
+    was_open = 0 < k_off < x.size and x[k_off - 1] > stroke_m - level
+    if was_open:
+        down = np.nonzero(x[k_off:] < half)[0]
+        if down.size:
+            r = crossing(k_off - 1, k_off + int(down[0]), (stroke_m - level) - x)
+            release = None if r is None else r - t_off_s
+    return MotionOnset(lift_off, release)
+
+
+def lift_error_stats(true_t_s: np.ndarray, true_lift_m: np.ndarray, rec: Reconstruction,
+                     impact_times_s: tuple[float, ...] = ()) -> dict:
+    """Lift error of a reconstruction against a true lift [m]: RMS over the
+    record, max, and the error at each impact time (interpolated)."""
+    err = rec.lift_m - np.interp(rec.t_s, true_t_s, true_lift_m)
+    at = [float(np.interp(ti, rec.t_s, rec.lift_m) - np.interp(ti, true_t_s, true_lift_m))
+          for ti in impact_times_s]
+    return {"rms_m": float(math.sqrt(np.mean(err ** 2))), "max_abs_m": float(np.max(np.abs(err))),
+            "at_impacts_m": at}

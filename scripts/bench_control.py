@@ -1,0 +1,349 @@
+#!/usr/bin/env python3
+"""Benchmark of the closed loop on the emulated ECU (issue 3's measured result).
+
+Runs, with measurement noise, one ECU (seeded scatter, four cylinders, eight
+optimisers) through the scenarios, in this order, so the table learns along
+the way:
+
+1. ``start``: power-up at the default operating point (12 V, 9.3 bar,
+   58.7 degC);
+2. ``supply_12_to_13.5V``: the first visit of 13.5 V (60 cycles; the
+   optimisers converge there and the table learns);
+3. ``supply_13.5_to_10V``: step to 10 V;
+4. ``gas_8_to_9.3bar``: settled at 8 bar (12 V), step to 9.3 bar;
+5. ``warmup_20_to_100C``: settled at a 20 degC coil, a ramp to 100 degC
+   (8 K/s, the set ramp of the thermal model);
+6. ``revisit_10_to_13.5V``: back at 58.7 degC and 10 V, a step to 13.5 V
+   again, now starting from the table learnt in scenario 2.
+
+For each scenario and each of the eight channels (cylinder x stop):
+
+* measurements (engine cycles) after the change until the true energy
+  (Eq. 15) is "within 10 % of the best achievable": primary criterion
+  ``W <= W_best + 0.1 (W_no_brake - W_best)`` (90 % of the achievable
+  reduction reached); the literal ``W <= 1.1 W_best`` is reported beside it.
+  ``W_best`` comes from a dense offline search on that cylinder's own plant
+  at the scenario's operating point (simulate_batch over a 20 us grid, a
+  5 us grid and a 1 us local refine, ``calibrate_lut.search``). Measurement
+  1 is the first event at the new operating point (it still runs with the
+  old pattern: the supervisor sees the change only in it). For the ramp,
+  the count runs from each supervisor reinitialisation, and the median is
+  over all of them.
+* the final impact velocity and rebound height (median of the last 5
+  cycles), the mean energy over the scenario against no brake pulses
+  (offline, same plant and operating point) and against the table alone
+  (a second ECU, same seed, in TABLE_ONLY mode, same sequence).
+
+Usage: ``scripts/bench_control.py [--out FILE.json] [--quick] [--seed N]``.
+The JSON holds per scenario ``median_cycles_to_converge`` and
+``energy_reduction_vs_uncontrolled`` (plus the per-channel details).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from calibrate_lut import SearchSpace, search  # noqa: E402  (script next to this one)
+
+from ecu_emulator.ecu import Ecu, EcuConfig, ThermalModel  # noqa: E402
+from ecu_emulator.ecu_types import ControlMode, CycleReport, OperatingPointCommand  # noqa: E402
+from ecu_emulator.plant import OperatingPoint  # noqa: E402
+
+STOPS = ("opening", "closing")
+DEFAULT_OP = OperatingPoint()
+
+
+@dataclass
+class Phase:
+    """One phase of the sequence: a command, then ``n`` cycles; counted
+    phases are scored against ``best_ops`` (coil temperature -> op)."""
+
+    name: str
+    command: OperatingPointCommand | None
+    n: int
+    counted: bool
+    best_temps_C: tuple[float, ...] = ()
+    u_V: float = DEFAULT_OP.u_supply_V
+    p_bar: float = DEFAULT_OP.p_gas_bar
+    ramp: bool = False
+
+
+def phases(quick: bool) -> list[Phase]:
+    """The scenario sequence (settling phases are not scored)."""
+    n, settle = (25, 40) if quick else (40, 60)
+    warm = (20.0, 60.0, 100.0) if quick else tuple(float(t) for t in range(20, 101, 10))
+    t0 = DEFAULT_OP.coil_temp_C
+    return [
+        Phase("start", None, n, True, (t0,), 12.0, 9.3),
+        # The first visit of 13.5 V (compared with the revisit at the end).
+        Phase("supply_12_to_13.5V", OperatingPointCommand(u_supply_V=13.5), settle, True, (t0,),
+              13.5, 9.3),
+        Phase("supply_13.5_to_10V", OperatingPointCommand(u_supply_V=10.0), n, True, (t0,),
+              10.0, 9.3),
+        Phase("settle 8 bar", OperatingPointCommand(u_supply_V=12.0, p_gas_bar=8.0), settle, False),
+        Phase("gas_8_to_9.3bar", OperatingPointCommand(p_gas_bar=9.3), n, True, (t0,), 12.0, 9.3),
+        Phase("settle 20 C", OperatingPointCommand(coil_temp_C=20.0), 140, False),
+        # 80 K at 8 K/s = 10 s = 250 cycles at 25 Hz, then 30 more at 100 degC.
+        Phase("warmup_20_to_100C", OperatingPointCommand(coil_temp_C=100.0), 280, True, warm,
+              12.0, 9.3, ramp=True),
+        Phase("settle 58.7 C, 10 V", OperatingPointCommand(coil_temp_C=t0, u_supply_V=10.0),
+              settle + 100, False),
+        Phase("revisit_10_to_13.5V", OperatingPointCommand(u_supply_V=13.5), n, True, (t0,),
+              13.5, 9.3),
+    ]
+
+
+@dataclass
+class Best:
+    """Offline references of one cylinder at one operating point."""
+
+    w_best: dict[str, float]
+    w_no_brake: dict[str, float]
+    y_best_us: dict[str, tuple[float, float]]
+
+
+def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace) -> dict[int, list[Best]]:
+    """Per cylinder (1-based): Best at each of the phase's temperatures."""
+    out: dict[int, list[Best]] = {}
+    for c in range(1, ecu.n_cylinders + 1):
+        refs = []
+        for temp in phase.best_temps_C:
+            op = OperatingPoint(phase.u_V, phase.p_bar, temp)
+            ro, rc = search([ecu.plants[c - 1]], op, ecu.drive_pattern(_no_brake()), space,
+                            relative=False, robust=False)
+            refs.append(Best({"opening": ro.w, "closing": rc.w},
+                             {"opening": ro.w_no_brake, "closing": rc.w_no_brake},
+                             {"opening": (ro.t_p_s * 1e6, ro.t_b_s * 1e6),
+                              "closing": (rc.t_p_s * 1e6, rc.t_b_s * 1e6)}))
+        out[c] = refs
+    return out
+
+
+def _no_brake():
+    from ecu_emulator.ecu_types import PulsePatternUs
+    return PulsePatternUs(0.0, 0.0, 0.0, 0.0)
+
+
+def _interp_ref(refs: list[Best], temps: tuple[float, ...], temp: float, stop: str
+                ) -> tuple[float, float]:
+    """(W_best, W_no_brake) at a coil temperature (log-linear between the
+    reference temperatures)."""
+    if len(refs) == 1:
+        return refs[0].w_best[stop], refs[0].w_no_brake[stop]
+    lb = np.interp(temp, temps, [math.log(max(r.w_best[stop], 1e-12)) for r in refs])
+    ln = np.interp(temp, temps, [math.log(max(r.w_no_brake[stop], 1e-12)) for r in refs])
+    return math.exp(lb), math.exp(ln)
+
+
+@dataclass
+class Record:
+    """Per counted phase: per cycle and cylinder, the report fields we score."""
+
+    reports: list[CycleReport] = field(default_factory=list)
+
+
+def run_sequence(ecu: Ecu, seq: list[Phase], log: bool = True) -> dict[str, Record]:
+    """Drive one ECU through the phases; keep the counted phases' reports."""
+    out: dict[str, Record] = {}
+    for ph in seq:
+        if ph.command is not None:
+            ecu.set_operating_point(ph.command)
+        rec = Record()
+        t0 = time.perf_counter()
+        for _ in range(ph.n):
+            r = ecu.step()
+            if ph.counted:
+                rec.reports.append(r)
+        if ph.counted:
+            out[ph.name] = rec
+        if log:
+            print(f"  [{ecu.mode.name}] {ph.name}: {ph.n} cycles in "
+                  f"{time.perf_counter() - t0:.1f} s", flush=True)
+    return out
+
+
+def _cycles_until(w: np.ndarray, thr: np.ndarray, starts: list[int]) -> list[int | None]:
+    """Per start index: 1-based count of measurements from the start until
+    w <= thr (None: never within the phase)."""
+    out = []
+    for s in starts:
+        idx = np.nonzero(w[s:] <= thr[s:])[0]
+        out.append(int(idx[0]) + 1 if idx.size else None)
+    return out
+
+
+def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Best]]) -> dict:
+    """Per-channel and per-scenario numbers of one counted phase."""
+    n = len(rec.reports)
+    channels = []
+    for c in sorted(refs):
+        for stop in STOPS:
+            rows = [next(cr for cr in r.cylinders if cr.cylinder == c) for r in rec.reports]
+            trows = [next(cr for cr in r.cylinders if cr.cylinder == c) for r in table_rec.reports]
+            key = "open" if stop == "opening" else "close"
+            w = np.array([getattr(cr, f"w_{key}_true") for cr in rows])
+            wt = np.array([getattr(cr, f"w_{key}_true") for cr in trows])
+            temps = np.array([cr.coil_temp_true_C for cr in rows])
+            ref = np.array([_interp_ref(refs[c], phase.best_temps_C, t, stop) for t in temps])
+            w_best, w_nb = ref[:, 0], ref[:, 1]
+            thr = w_best + 0.1 * (w_nb - w_best)
+            if phase.ramp:
+                # Each supervisor reinitialisation during the ramp is an
+                # operating-point change; its event counts as measurement 1.
+                tag = f"cyl{c} reinit:"
+                starts = [k for k, r in enumerate(rec.reports)
+                          if any(d.startswith(tag) for d in r.decisions)] or [0]
+            else:
+                starts = [0]
+            cyc = _cycles_until(w, thr, starts)
+            cyc_strict = _cycles_until(w, 1.1 * w_best, starts)
+            cyc_2x = _cycles_until(w, 2.0 * w_best, starts)
+            last = rows[-5:]
+            v_imp = float(np.median([getattr(cr, f"impact_velocity_{key}_m_s") for cr in last]))
+            reb = float(np.median([getattr(cr, f"rebound_{key}_m") for cr in last]))
+            channels.append({
+                "cylinder": c, "stop": stop,
+                "cycles_to_converge": cyc, "cycles_to_1.1_best": cyc_strict,
+                "cycles_to_2_best": cyc_2x, "w_first": float(w[starts[0]]),
+                "w_best": float(np.mean(w_best)), "w_no_brake": float(np.mean(w_nb)),
+                "w_mean": float(np.mean(w)), "w_table_only_mean": float(np.mean(wt)),
+                "w_final_median": float(np.median(w[-5:])),
+                "final_over_best": float(np.median(w[-5:]) / np.mean(w_best[-5:])),
+                "reduction_vs_no_brake": float(np.mean(w_nb) / np.mean(w)),
+                "reduction_vs_table_only": float(np.mean(wt) / np.mean(w)),
+                "impact_velocity_m_s": v_imp, "rebound_height_m": reb,
+                "within_after_first": _stay_fraction(w, thr),
+            })
+    firsts = [c for ch in channels for c in ch["cycles_to_converge"]]
+    never = sum(1 for c in firsts if c is None)
+    finite = [c for c in firsts if c is not None]
+    # A channel that never converges counts as "more than the phase".
+    med = float(np.median([c if c is not None else n + 1 for c in firsts]))
+    red = {}
+    for stop in STOPS:
+        chs = [ch for ch in channels if ch["stop"] == stop]
+        red[stop] = float(np.mean([ch["w_no_brake"] for ch in chs]) /
+                          np.mean([ch["w_mean"] for ch in chs]))
+    red["min_channel"] = float(min(ch["reduction_vs_no_brake"] for ch in channels))
+    strict = [c for ch in channels for c in ch["cycles_to_1.1_best"]]
+    two = [c for ch in channels for c in ch["cycles_to_2_best"]]
+    return {"median_cycles_to_converge": med,
+            "n_never_converged": never,
+            "median_cycles_to_1.1_best": float(np.median([c if c is not None else n + 1
+                                                          for c in strict])),
+            "median_cycles_to_2_best": float(np.median([c if c is not None else n + 1
+                                                        for c in two])),
+            "w_first_over_no_brake": {
+                stop: float(np.mean([ch["w_first"] / ch["w_no_brake"] for ch in channels
+                                     if ch["stop"] == stop])) for stop in STOPS},
+            "energy_reduction_vs_uncontrolled": red,
+            "energy_reduction_vs_table_only": {
+                stop: float(np.mean([ch["w_table_only_mean"] for ch in channels
+                                     if ch["stop"] == stop]) /
+                            np.mean([ch["w_mean"] for ch in channels if ch["stop"] == stop]))
+                for stop in STOPS},
+            "n_cycles": n, "n_convergence_episodes": len(firsts),
+            "cycles_to_converge_all": firsts, "max_cycles_to_converge": max(finite, default=None),
+            "channels": channels}
+
+
+def _stay_fraction(w: np.ndarray, thr: np.ndarray) -> float:
+    """Fraction of the cycles after the first one within the criterion
+    that stay within it (probes and line-search trials cost energy)."""
+    idx = np.nonzero(w <= thr)[0]
+    if idx.size == 0:
+        return 0.0
+    return float(np.mean(w[idx[0]:] <= thr[idx[0]:]))
+
+
+def print_tables(results: dict) -> None:
+    """One rich table per scenario (plain text if rich is missing)."""
+    try:
+        from rich.console import Console
+        from rich.table import Table
+    except ImportError:  # pragma: no cover
+        print(json.dumps(results, indent=1))
+        return
+    con = Console(width=170)
+    for name, res in results["scenarios"].items():
+        red = res["energy_reduction_vs_uncontrolled"]
+        t = Table(title=f"{name}: median {res['median_cycles_to_converge']:.1f} cycles to "
+                        f"converge, energy x{red['opening']:.0f} (open) / x{red['closing']:.0f} "
+                        f"(close) below no brake")
+        for col in ("cyl", "stop", "cycles", "to 2 W_best", "to 1.1 W_best", "W_best", "W first",
+                    "W mean", "final/best", "x below no brake", "x below table",
+                    "v_impact [m/s]", "rebound [um]"):
+            t.add_column(col, justify="right")
+        for ch in res["channels"]:
+            cyc = ch["cycles_to_converge"]
+            cs = ch["cycles_to_1.1_best"]
+
+            def fmt(v):
+                return ",".join("-" if c is None else str(c) for c in v) if len(v) <= 4 else (
+                    f"med {np.median([c if c is not None else 999 for c in v]):.0f} of {len(v)}")
+            t.add_row(str(ch["cylinder"]), ch["stop"], fmt(cyc), fmt(ch["cycles_to_2_best"]),
+                      fmt(cs), f"{ch['w_best']:.1e}", f"{ch['w_first']:.1e}",
+                      f"{ch['w_mean']:.1e}", f"{ch['final_over_best']:.1f}",
+                      f"{ch['reduction_vs_no_brake']:.0f}", f"{ch['reduction_vs_table_only']:.1f}",
+                      f"{ch['impact_velocity_m_s']:.3f}", f"{ch['rebound_height_m'] * 1e6:.1f}")
+        con.print(t)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    ap.add_argument("--quick", action="store_true", help="shorter phases, 3 warm-up references")
+    ap.add_argument("--seed", type=int, default=0, help="ECU seed (scatter and noise)")
+    ns = ap.parse_args(argv)
+    if ns.out is not None and not ns.out.parent.is_dir():
+        print(f"bench_control: cannot write {ns.out}: no directory {ns.out.parent}", file=sys.stderr)
+        return 2
+    t_start = time.perf_counter()
+    seq = phases(ns.quick)
+    cfg = EcuConfig(thermal=ThermalModel(mode="ramp", ramp_K_per_s=8.0))
+    ecu = Ecu(cfg, seed=ns.seed)
+    table_ecu = Ecu(EcuConfig(thermal=cfg.thermal, mode=ControlMode.TABLE_ONLY), seed=ns.seed)
+    space = SearchSpace()
+    print("offline references (dense search per cylinder) ...", flush=True)
+    refs = {ph.name: offline_references(ecu, ph, space) for ph in seq if ph.counted}
+    print(f"  done in {time.perf_counter() - t_start:.0f} s", flush=True)
+    print("closed loop (CLOSED_LOOP_2D) ...", flush=True)
+    recs = run_sequence(ecu, seq)
+    print("table only (TABLE_ONLY, same seed) ...", flush=True)
+    trecs = run_sequence(table_ecu, seq)
+    results = {"seed": ns.seed, "quick": ns.quick, "scenarios": {}}
+    for ph in seq:
+        if ph.counted:
+            results["scenarios"][ph.name] = score(ph, recs[ph.name], trecs[ph.name], refs[ph.name])
+    results["n_learned"] = {c.cylinder: c.n_learned for c in ecu.controllers}
+    results["runtime_s"] = time.perf_counter() - t_start
+    print_tables(results)
+    summary = {k: {"median_cycles_to_converge": v["median_cycles_to_converge"],
+                   "median_cycles_to_2_best": v["median_cycles_to_2_best"],
+                   "energy_reduction_vs_uncontrolled": v["energy_reduction_vs_uncontrolled"],
+                   "energy_reduction_vs_table_only": v["energy_reduction_vs_table_only"],
+                   "w_first_over_no_brake": v["w_first_over_no_brake"]}
+               for k, v in results["scenarios"].items()}
+    print(json.dumps(summary, indent=1))
+    if ns.out is not None:
+        try:
+            ns.out.write_text(json.dumps(results, indent=1))
+        except OSError as exc:
+            print(f"bench_control: cannot write {ns.out}: {exc}", file=sys.stderr)
+            return 1
+        print(f"wrote {ns.out}")
+    print(f"total {time.perf_counter() - t_start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,196 @@
+"""One cylinder's controller: safe limits, table, modes, manual override."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ecu_emulator.controller.channel import (BaseTable, CylinderController, SafeLimits,
+                                             default_table_path)
+from ecu_emulator.controller.lookup_table import LookupTable, LUTGrid
+from ecu_emulator.ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReason,
+                                    UnsafePatternError)
+
+US = 1e-6
+OP = (12.0, 9.3, 58.7)
+LIMITS = SafeLimits.from_window(4.5e-3, 3.5e-3)
+
+
+def small_table() -> BaseTable:
+    """A constant table: opening 250 us after a 1.2 ms lift-off, closing
+    180 us after a 0.8 ms release (the default injector's numbers)."""
+    g = LUTGrid((10.0, 16.0), (6.0, 11.0), (0.0, 120.0))
+    rel = LookupTable.constant(250e-6, 300e-6, 180e-6, 550e-6, grid=g)
+    ons = LookupTable.constant(1.2e-3, 0.0, 0.8e-3, 0.0, grid=g, learning_rate=1.0,
+                               max_deviation_s=None)
+    return BaseTable(rel, ons)
+
+
+def controller(mode=ControlMode.CLOSED_LOOP_2D) -> CylinderController:
+    c = CylinderController(1, small_table(), LIMITS, OP, mode=mode)
+    c.next_pattern()
+    c.tell_energies(5e-3, 1e-2)        # the first (no-brake) event
+    return c
+
+
+def inside(p: PulsePatternUs, lim: SafeLimits = LIMITS) -> bool:
+    return lim.contains(p)
+
+
+# ------------------------------------------------------------ safe limits
+
+def test_box_keeps_brakes_inside_the_window_and_off_the_edges():
+    t_inj, rec = 4.5e-3, 3.5e-3
+    lim = SafeLimits.from_window(t_inj, rec)
+    lo_po, hi_po = lim.t_p_o
+    assert lo_po >= 100 * US                              # not on the switch-on edge
+    assert hi_po + lim.t_b_o[1] <= t_inj - 100 * US       # ends before switch-off
+    assert lim.t_b_o[0] == 0.0 and lim.t_b_c[0] == 0.0    # no negative widths
+    assert lim.t_p_c[0] >= 100 * US
+    assert lim.t_p_c[1] + lim.t_b_c[1] <= rec - 1.0e-3     # the needle rests before the end
+    d = lim.as_us_dict()
+    assert set(d) == {"t_p_o_us", "t_b_o_us", "t_p_c_us", "t_b_c_us"}
+
+
+def test_check_names_the_coordinate():
+    ok = PulsePatternUs(1400, 300, 950, 550)
+    LIMITS.check(ok)
+    with pytest.raises(UnsafePatternError, match="t_b_o_us"):
+        LIMITS.check(PulsePatternUs(1400, -1, 950, 550))
+    with pytest.raises(UnsafePatternError, match="t_p_c_us"):
+        LIMITS.check(PulsePatternUs(1400, 300, 5000, 550))
+    with pytest.raises(UnsafePatternError, match="not a finite"):
+        LIMITS.check(PulsePatternUs(math.nan, 300, 950, 550))
+
+
+def test_too_short_a_window_has_no_box():
+    with pytest.raises(ValueError, match="no safe brake window"):
+        SafeLimits.from_window(250e-6, 3.5e-3)
+
+
+# ------------------------------------------------------------ table
+
+def test_base_pattern_is_relative_to_the_onset_and_learns():
+    t = small_table()
+    y = t.base_pattern(OP, "opening")
+    assert y == pytest.approx([1.45e-3, 300e-6])                 # nominal onset 1.2 ms
+    assert t.base_pattern(OP, "opening", onset_s=1.1e-3) == pytest.approx([1.35e-3, 300e-6])
+    t.learn(OP, "opening", [1.38e-3, 320e-6], onset_s=1.1e-3, fraction=1.0)
+    assert t.base_pattern(OP, "opening", 1.1e-3) == pytest.approx([1.38e-3, 320e-6], abs=1e-9)
+    for _ in range(3):     # halfway, and it stays there when learnt again
+        t.learn(OP, "opening", [1.39e-3, 340e-6], onset_s=1.1e-3, fraction=0.5)
+    assert t.base_pattern(OP, "opening", 1.1e-3) == pytest.approx([1.37e-3, 320e-6], abs=1e-9)
+    assert t.base_pattern(OP, "closing") == pytest.approx([0.98e-3, 550e-6])
+
+
+def test_shipped_table_loads_and_is_finite():
+    t = BaseTable.load(default_table_path())
+    y = t.base_pattern(OP, "opening")
+    assert np.all(np.isfinite(y)) and 1.0e-3 < y[0] < 2.0e-3
+    assert 1.0e-3 < t.nominal_onset_s(OP, "opening") < 1.4e-3
+
+
+# ------------------------------------------------------------ controller logic
+
+def test_first_event_fires_no_brake_then_the_table():
+    c = CylinderController(1, small_table(), LIMITS, OP)
+    p0 = c.next_pattern()
+    assert p0.t_b_o_us == 0.0 and p0.t_b_c_us == 0.0
+    c.tell_energies(5e-3, 1e-2)
+    assert c.reinit_reason("opening") is ReinitReason.STARTUP
+    p1 = c.next_pattern()
+    assert (p1.t_p_o_us, p1.t_b_o_us) == pytest.approx((1450.0, 300.0))
+    assert (p1.t_p_c_us, p1.t_b_c_us) == pytest.approx((980.0, 550.0))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(st.floats(0.0, 0.5), st.just(math.nan), st.just(math.inf),
+                          st.floats(1e-7, 1e-3)), min_size=20, max_size=60),
+       st.integers(0, 2**16))
+def test_patterns_never_leave_the_safe_limits(energies, seed):
+    """Whatever the optimisers are told (noise, spikes, misfires), every
+    pattern fired is inside the box."""
+    rng = np.random.default_rng(seed)
+    c = controller()
+    for w in energies:
+        p = c.next_pattern()
+        assert inside(p)
+        c.tell_energies(w, w * rng.uniform(0.1, 10.0) if math.isfinite(w) else w)
+        if rng.uniform() < 0.05:
+            c.reinit(ReinitReason.BENCH_REQUEST)
+
+
+def test_modes_take_effect():
+    c = controller()
+    c.set_mode(ControlMode.OFF)
+    p = c.next_pattern()
+    assert p.t_b_o_us == 0.0 and p.t_b_c_us == 0.0
+    assert c.state("opening") is OptimiserState.OFF
+    c.set_mode(ControlMode.TABLE_ONLY)
+    p = c.next_pattern()
+    assert (p.t_p_o_us, p.t_b_o_us) == pytest.approx((1450.0, 300.0))
+    assert c.state("closing") is OptimiserState.TABLE_ONLY
+    c.set_mode(ControlMode.CLOSED_LOOP_2D)
+    assert c.reinit_reason("opening") is ReinitReason.BENCH_REQUEST
+    c.next_pattern()
+    assert c.state("opening") in (OptimiserState.GRADIENT, OptimiserState.PRE_INIT)
+
+
+def test_one_d_mode_holds_the_width():
+    c = controller(ControlMode.CLOSED_LOOP_1D)
+    widths, positions = set(), set()
+    for k in range(30):
+        p = c.next_pattern()
+        widths.add(round(p.t_b_o_us, 6))
+        positions.add(round(p.t_p_o_us, 6))
+        c.tell_energies(1e-4 * (1 + ((p.t_p_o_us - 1430.0) / 20.0) ** 2), 1e-4)
+    assert len(widths) == 1 and len(positions) > 3
+    assert c.state("opening") in (OptimiserState.ONE_D, OptimiserState.CONVERGED)
+
+
+def test_manual_override_obeyed_and_rejected_outside_the_limits():
+    c = controller()
+    manual = PulsePatternUs(1500.0, 200.0, 900.0, 400.0)
+    c.set_manual(manual)
+    for _ in range(3):
+        assert c.next_pattern() == manual
+        c.tell_energies(1e-3, 1e-3)
+    assert c.state("opening") is OptimiserState.MANUAL
+    with pytest.raises(UnsafePatternError):
+        c.set_manual(PulsePatternUs(1500.0, 5000.0, 900.0, 400.0))
+    assert c.manual == manual                                 # the bad one changed nothing
+    c.set_manual(None)
+    assert c.manual is None and c.reinit_reason("closing") is ReinitReason.BENCH_REQUEST
+    assert c.next_pattern() != manual
+
+
+def test_frozen_controller_fires_the_table_and_does_not_learn():
+    c = controller()
+    c.freeze()
+    before = c.table.relative.values.copy()
+    for _ in range(5):
+        p = c.next_pattern()
+        assert (p.t_p_o_us, p.t_b_o_us) == pytest.approx((1450.0, 300.0))
+        c.tell_energies(1e-5, 1e-5)
+    np.testing.assert_array_equal(c.table.relative.values, before)
+    assert c.state("opening") is OptimiserState.TABLE_ONLY
+    c.unfreeze()
+    assert c.reinit_reason("opening") is ReinitReason.FAULT
+
+
+def test_converged_pattern_is_learnt_into_the_table():
+    c = controller()
+    y_star = np.array([1430.0, 280.0])
+    for _ in range(120):
+        p = c.next_pattern()
+        z = (np.array([p.t_p_o_us, p.t_b_o_us]) - y_star) / [10.0, 25.0]
+        c.tell_energies(1e-5 + 1e-4 * float(z @ z), 1e-4)
+        if c.optimiser("opening").n_converged:
+            break
+    assert c.optimiser("opening").n_converged >= 1 and c.n_learned >= 1
+    learnt = c.table.base_pattern(OP, "opening")
+    assert abs(learnt[0] / US - 1430.0) < abs(1450.0 - 1430.0)

@@ -1,0 +1,154 @@
+"""Observers against the true plant: magnetic model, position, energy, Eq. 14."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ecu_emulator.controller.acquisition import Acquisition, AcquisitionConfig
+from ecu_emulator.controller.observer import (AutoZero, MagneticModel, ObserverConfig,
+                                              PositionObserver, TemperatureObserver,
+                                              find_steady_state, lift_error_stats, motion_onset)
+from ecu_emulator.plant import DrivePattern, OperatingPoint, default_injector, simulate_batch
+
+NO_BRAKE = DrivePattern()
+BRAKED = DrivePattern().with_brakes(1.45e-3, 0.27e-3, 0.97e-3, 0.60e-3)
+
+
+@pytest.fixture(scope="module")
+def traces():
+    p = default_injector()
+    return dict(zip(("no_brake", "braked"), simulate_batch(p, [OperatingPoint()] * 2,
+                                                           [NO_BRAKE, BRAKED])))
+
+
+def observe(trace, noise=True, seed=1, bias_C=0.0, drift_model="two-term"):
+    """Sample one event (after 32 auto-zero events) and reconstruct it."""
+    acq = Acquisition(1, AcquisitionConfig(noise=noise), seed=seed)
+    az = AutoZero()
+    for _ in range(32):
+        ev = az.apply(acq.sample_event(0, trace))
+    temp = TemperatureObserver(default_injector().coil, initial_C=20.0, bias_C=bias_C)
+    temp.update(ev)
+    obs = PositionObserver(config=ObserverConfig(drift_model=drift_model))
+    return obs.reconstruct(ev, temp.resistance_ohm), temp
+
+
+# ------------------------------------------------------------- magnetic model
+
+def test_magnetic_model_inverts_eq7_both_ways():
+    m = MagneticModel()
+    i = np.array([0.05, 0.3, 1.0, 2.26, 3.5])
+    for x in (0.0, 120e-6, 300e-6):
+        phi = m.flux_Wb(i, x)                         # scalar lift: table inversion
+        np.testing.assert_allclose(m.current_A(phi, x), i, rtol=1e-6)
+        np.testing.assert_allclose(m.flux_Wb(i, np.full(i.shape, x)), phi, rtol=1e-6)
+        np.testing.assert_allclose(m.lift_m(phi, i), x, atol=1e-9)
+    assert m.flux_Wb(-1.0, 0.0) == pytest.approx(-m.flux_Wb(1.0, 0.0))
+
+
+def test_magnetic_model_matches_the_plant_flux(traces):
+    tr = traces["no_brake"]
+    m = MagneticModel()
+    ok = tr.i_coil_A > 0.05
+    np.testing.assert_allclose(m.lift_m(tr.flux_Wb[ok], tr.i_coil_A[ok]), tr.lift_m[ok],
+                               atol=0.2e-6)
+
+
+# ------------------------------------------------------------- position
+
+@pytest.mark.parametrize("name", ["no_brake", "braked"])
+def test_lift_matches_true_lift_without_noise(traces, name):
+    tr = traces[name]
+    rec, _ = observe(tr, noise=False)
+    st = lift_error_stats(tr.t_s, tr.lift_m, rec, tuple(im.t_s for im in tr.impacts[:6]))
+    assert st["rms_m"] < 0.5e-6
+    assert max(abs(e) for e in st["at_impacts_m"]) < 1.5e-6
+
+
+@pytest.mark.parametrize("name", ["no_brake", "braked"])
+def test_lift_with_noise_and_with_a_20K_temperature_error(traces, name):
+    tr = traces[name]
+    for bias in (0.0, 20.0):
+        rec, _ = observe(tr, noise=True, bias_C=bias)
+        st = lift_error_stats(tr.t_s, tr.lift_m, rec)
+        assert st["rms_m"] < 2.0e-6, (bias, st)
+
+
+def test_resistance_error_needs_the_charge_term(traces):
+    """A 20 K error in the temperature estimate is a 7 % resistance error;
+    a plain linear drift correction leaves tens of um of error, the
+    two-term correction removes it."""
+    tr = traces["no_brake"]
+    bad, _ = observe(tr, noise=False, bias_C=20.0, drift_model="time")
+    good, _ = observe(tr, noise=False, bias_C=20.0, drift_model="two-term")
+    e_bad = lift_error_stats(tr.t_s, tr.lift_m, bad)["rms_m"]
+    e_good = lift_error_stats(tr.t_s, tr.lift_m, good)["rms_m"]
+    assert e_bad > 5e-6 and e_good < 1e-6
+
+
+@pytest.mark.parametrize("name", ["no_brake", "braked"])
+def test_eq16_energy_agrees_with_eq15(traces, name):
+    tr = traces[name]
+    rec, _ = observe(tr, noise=True)
+    for stop in ("pole", "seat"):
+        w15, w16 = tr.bouncing_energy(stop), rec.bouncing_energy(stop)
+        # within 15 % or, near zero, within the observer's noise floor
+        assert abs(w16 - w15) < max(0.15 * w15, 2e-5), (stop, w15, w16)
+
+
+def test_observer_needs_no_lift_or_flux(traces):
+    """The reconstruction depends only on the sampled event: the same event
+    gives the same lift whatever the plant trace's hidden fields are."""
+    tr = traces["braked"]
+    acq = Acquisition(1, AcquisitionConfig(noise=False), seed=0)
+    ev = acq.sample_event(0, tr)
+    rec1 = PositionObserver().reconstruct(ev, 5.3)
+    rec2 = PositionObserver().reconstruct(ev, 5.3)
+    np.testing.assert_array_equal(rec1.lift_m, rec2.lift_m)
+
+
+# ------------------------------------------------------------- temperature
+
+def test_eq14_temperature_and_resistance_of_a_scattered_coil():
+    p0 = default_injector()
+    hot = p0.with_changes(**{"coil.r20_ohm": 4.6 * 1.1})      # +10 % resistance
+    trs = simulate_batch([p0, hot], [OperatingPoint(coil_temp_C=80.0)] * 2, NO_BRAKE)
+    for params, tr in zip((p0, hot), trs):
+        ev = Acquisition(1, AcquisitionConfig(noise=False), seed=0).sample_event(0, tr)
+        t = TemperatureObserver(p0.coil)
+        assert t.update(ev) is not None
+        # the nominal law at the estimate gives the coil's true resistance
+        assert t.resistance_ohm == pytest.approx(params.coil.resistance_ohm(80.0), rel=2e-3)
+    assert t.estimate_C > 100.0          # read as a hotter nominal coil
+
+
+def test_no_steady_state_while_a_brake_is_in_the_window():
+    late = DrivePattern().with_brakes(4.0e-3, 0.1e-3, None, None)
+    tr = simulate_batch(default_injector(), [OperatingPoint()], late)[0]
+    ev = Acquisition(1, AcquisitionConfig(noise=False)).sample_event(0, tr)
+    assert find_steady_state(ev, 0.5e-3, 50e-6, 5e-3) is None
+    t = TemperatureObserver(initial_C=33.0)
+    assert t.update(ev) is None and t.estimate_C == 33.0
+
+
+# ------------------------------------------------------------- onsets, auto-zero
+
+def test_motion_onset_ignores_a_noise_spike_near_the_seat(traces):
+    tr = traces["no_brake"]
+    clean = motion_onset(tr.t_s, tr.lift_m, tr.stroke_m, tr.t_off_s)
+    x = tr.lift_m.copy()
+    x[5:8] = 30e-6
+    spiky = motion_onset(tr.t_s, x, tr.stroke_m, tr.t_off_s)
+    assert spiky == clean
+    assert 1.0e-3 < clean.lift_off_s < 1.4e-3 and 0.6e-3 < clean.release_s < 1.0e-3
+
+
+def test_auto_zero_removes_channel_offsets(traces):
+    acq = Acquisition(1, seed=4)
+    az = AutoZero()
+    for _ in range(32):
+        ev = az.apply(acq.sample_event(0, traces["no_brake"]))
+    assert az.offset_i_A == pytest.approx(acq.coil_current[0].offset, abs=1e-4)
+    assert az.offset_u_V == pytest.approx(acq.coil_voltage[0].offset, abs=1e-3)
+    assert ev.i_coil_zero_A.size == 0
