@@ -1,0 +1,497 @@
+"""The bench client against the real emulator, at CAN level, through the client only.
+
+Two transports:
+
+- in one process: ``CanNode`` around the real ``Ecu`` in a thread, on python-can's
+  ``virtual`` interface (a unique channel per test);
+- across processes: ``python -m ecu_emulator.cli --interface virtual --serve-remote
+  127.0.0.1:0 --fast`` in a child process, the client on python-can-remote's
+  ``remote`` interface over 127.0.0.1.
+
+Nothing of python-can is mocked. The emulator runs as fast as possible, so the
+tests follow engine cycles (``cycle_reports``), never the wall clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from bench_tool.client import BenchClient, CommandRejected, NoEcuResponse, WaitTimeout
+
+pytest.importorskip("ecu_emulator.ecu", reason="ecu_emulator/ecu.py not there yet")
+
+from ecu_emulator import cli  # noqa: E402
+from ecu_emulator.can_node import CanNode  # noqa: E402
+from ecu_emulator.ecu import Ecu  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.slow
+
+# the default operating point of the issue's scenarios
+OP = dict(n_engine_rpm=6000.0, t_inj_us=4500.0, u_supply_V=13.5, p_gas_bar=8.0, T_coil_degC=20.0)
+
+
+# ---------------------------------------------------------------------------- rigs
+
+_WARM = []
+
+
+def _warm_up():
+    """Compile the plant once per process (a throwaway Ecu), as the CLI does, so the
+    first engine cycle of a test does not block its node for the JIT."""
+    if not _WARM:
+        Ecu(seed=99).step()
+        _WARM.append(True)
+
+
+class InProcessEmulator:
+    """The real Ecu behind a CanNode, run freely (``speed=None``) in a thread."""
+
+    def __init__(self, seed: int = 0):
+        _warm_up()
+        self.channel = f"integration-{uuid.uuid4().hex}"
+        self.node_bus = can.Bus(interface="virtual", channel=self.channel)
+        self.ecu = Ecu(seed=seed)
+        self.node = CanNode(self.ecu, self.node_bus)
+        self.stop = threading.Event()
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True, name="ecu")
+        self.thread.start()
+
+    def _run(self):
+        try:
+            self.node.run(self.stop, speed=None)
+        except BaseException as exc:  # surfaced by close()
+            self.error = exc
+
+    def bus(self) -> can.BusABC:
+        return can.Bus(interface="virtual", channel=self.channel)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(timeout=10)
+        self.node_bus.shutdown()
+        assert self.error is None, self.error
+
+
+class SubprocessEmulator:
+    """``python -m ecu_emulator.cli`` serving its virtual bus on 127.0.0.1 (free port)."""
+
+    def __init__(self, *extra: str):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "ecu_emulator.cli", "--interface", "virtual", "--channel",
+             f"sub-{uuid.uuid4().hex[:8]}", "--serve-remote", "127.0.0.1:0", "--fast",
+             "--log-level", "warning", *extra],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()     # "ecu-emulator: serving ws://127.0.0.1:PORT/"
+        m = re.search(r"(ws://127\.0\.0\.1:\d+/)", line)
+        if not m:
+            self.proc.kill()
+            raise RuntimeError(f"emulator did not start: {line!r} {self.proc.stderr.read()}")
+        self.url = m.group(1)
+
+    def bus(self) -> can.BusABC:
+        return can.Bus(interface="remote", channel=self.url)
+
+    def close(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc.stdout.close()
+        self.stderr = self.proc.stderr.read()
+        self.proc.stderr.close()
+        return self.proc.returncode
+
+
+@pytest.fixture(scope="module")
+def remote_emulator():
+    """One emulator process for the module's remote-transport tests (each test gets
+    its own client and websocket connection)."""
+    emu = SubprocessEmulator()
+    yield emu
+    rc = emu.close()
+    assert rc == 0, emu.stderr
+
+
+@pytest.fixture(params=["virtual", "remote"])
+def bench(request):
+    """A connected BenchClient on a running emulator at the default operating point:
+    a fresh in-process emulator, or the shared emulator process (reset to defaults)."""
+    if request.param == "virtual":
+        emu = InProcessEmulator()
+    else:
+        emu = request.getfixturevalue("remote_emulator")
+    bus = emu.bus()
+    client = BenchClient(bus)
+    client.set_operating_point(**OP)
+    if request.param == "remote":   # undo what an earlier test may have left
+        client.wait_for(lambda: client.status().state != "safe_state", 15)
+        client.clear_manual_pattern()
+        client.set_mode("closed_loop_2d")
+        client.clear_faults()
+    yield client
+    client.close()
+    bus.shutdown()
+    if request.param == "virtual":
+        emu.close()
+
+
+def next_cycles(client: BenchClient, n: int, timeout_s: float = 20.0):
+    """The next ``n`` complete engine cycles (all four cylinders)."""
+    out = []
+    deadline = time.monotonic() + timeout_s
+    for cycle in client.cycle_reports():
+        if len(cycle.cylinders) == 4:
+            out.append(cycle)
+        if len(out) >= n:
+            return out
+        assert time.monotonic() < deadline, f"only {len(out)} complete cycles in {timeout_s} s"
+    raise AssertionError("unreachable")
+
+
+# ----------------------------------------------------------------------- behaviour
+
+def test_reports_status_and_cycle_grouping(bench):
+    cycles = next_cycles(bench, 5)
+    numbers = [c.engine_cycle for c in cycles]
+    assert numbers == list(range(numbers[0], numbers[0] + 5))
+    for c in cycles:
+        assert sorted(r.cylinder for r in c.cylinders) == [1, 2, 3, 4]
+        assert [r.cylinder for r in c.cylinders] == [1, 3, 4, 2]   # firing order
+        for r in c.cylinders:
+            assert r.complete and r.pattern is not None and r.w_open_true is not None
+            assert 0 <= r.w_open <= 1 and 0 <= r.w_close <= 1
+    st = bench.status()
+    assert st.state in ("running", "degraded")
+    assert st.u_supply_meas_V == pytest.approx(13.5, abs=0.5)
+    assert st.p_gas_meas_bar == pytest.approx(8.0, abs=0.5)
+    assert all(t is not None and -40 <= t <= 200 for t in st.coil_temps_degC)
+    assert sum(bench.rx_errors.values()) == 0
+    assert bench.latest(1) is not None and bench.latest(1).engine_cycle >= numbers[0]
+    # next_cycles: only cycles completed after the call, consecutive
+    last_before = bench.latest(2).engine_cycle
+    fresh = bench.next_cycles(3, timeout_s=10)
+    assert [c.engine_cycle for c in fresh] == list(range(fresh[0].engine_cycle,
+                                                         fresh[0].engine_cycle + 3))
+    assert fresh[0].engine_cycle > last_before
+
+
+def test_operating_point_change_reinitialises_and_energies_fall(bench):
+    """Supply step 13.5 V -> 10 V (the controller benchmark's scenario), seen over CAN.
+
+    Target as in scripts/bench_control.py: 90 % of the achievable reduction,
+    ``W <= W_best + 0.1 (W_no_brake - W_best)``, with ``W_no_brake`` measured here
+    in mode ``off`` and ``W_best`` bounded by the best energy the ECU reached.
+    """
+    next_cycles(bench, 40)                          # settled at 13.5 V
+    bench.set_operating_point(u_supply_V=10.0)
+    after = []
+    deadline = time.monotonic() + 30
+    for cycle in bench.cycle_reports():
+        assert time.monotonic() < deadline
+        if len(cycle.cylinders) != 4:
+            continue
+        if after or all(r.reinit_reason_open == "supply_voltage" for r in cycle.cylinders):
+            after.append(cycle)
+        if len(after) >= 30:
+            break
+    # the supervisor reinitialised every channel from the table
+    first = after[0].cylinders
+    assert all(r.reinit_reason_close == "supply_voltage" for r in first)
+    assert all(r.iter_open <= 1 and r.iter_close <= 1 for r in first)
+    # the same operating point without brake pulses
+    bench.set_mode("off")
+    off = [c for c in next_cycles(bench, 6) if all(r.state_open == "off" for r in c.cylinders)][-3:]
+    assert len(off) == 3
+    bench.set_mode("closed_loop_2d")
+    cycles_needed, reductions = [], []
+    for cyl in (1, 2, 3, 4):
+        for key in ("w_open_true", "w_close_true"):
+            series = [getattr(c.cylinder(cyl), key) for c in after]
+            w_nb = statistics.median(getattr(c.cylinder(cyl), key) for c in off)
+            w_best = min(series)
+            threshold = w_best + 0.1 * (w_nb - w_best)
+            cycles_needed.append(next(k + 1 for k, w in enumerate(series) if w <= threshold))
+            reductions.append(w_nb / statistics.mean(series[4:10]))
+    assert statistics.median(cycles_needed) <= 10, cycles_needed
+    assert statistics.median(reductions) >= 10, reductions
+
+
+def test_requested_reinit_restarts_from_the_table(bench):
+    next_cycles(bench, 30)
+    ack = bench.request_reinit(cylinder=2)
+    assert ack.result == "accepted"
+    seen = None
+    for cycle in bench.cycle_reports(timeout_s=10):
+        r = cycle.cylinder(2)
+        if r is not None and r.reinit_reason_open == "bench_request":
+            seen = (cycle, r)
+            break
+    cycle, r = seen
+    assert r.reinit_reason_close == "bench_request"
+    assert r.iter_open <= 1 and r.iter_close <= 1
+    # the other cylinders were left alone
+    assert all(cycle.cylinder(c).reinit_reason_open != "bench_request" for c in (1, 3, 4))
+    # one stop only
+    bench.request_reinit(cylinder=3, stop="closing")
+    r3 = bench.wait_for(lambda: (x := bench.latest(3)) and x.reinit_reason_close == "bench_request"
+                        and x, 15)
+    assert r3.reinit_reason_open != "bench_request"
+
+
+def test_mode_change_takes_effect(bench):
+    next_cycles(bench, 5)
+    bench.set_mode("table_only")
+    bench.wait_for(lambda: bench.status().mode == "table_only", 15)
+    cycles = next_cycles(bench, 3)
+    assert all(r.state_open == "table_only" and r.state_close == "table_only"
+               for c in cycles for r in c.cylinders)
+    bench.set_mode("off")
+    bench.wait_for(lambda: bench.status().mode == "off", 15)
+    cycles = next_cycles(bench, 3)
+    assert all(r.state_open == "off" and r.pattern.t_b_o_us == 0 and r.pattern.t_b_c_us == 0
+               for c in cycles for r in c.cylinders)
+    bench.set_mode("closed_loop_2d")
+    bench.wait_for(lambda: bench.status().mode == "closed_loop_2d", 15)
+
+
+def test_manual_override_obeyed_and_rejected_outside_safe_limits(bench):
+    cycles = next_cycles(bench, 3)
+    base = cycles[-1].cylinder(1).pattern
+    want = (round(base.t_p_o_us) + 10, round(base.t_b_o_us), round(base.t_p_c_us) + 5,
+            round(base.t_b_c_us))
+    bench.set_manual_pattern(1, *want)
+    r = bench.wait_for(lambda: (x := bench.latest(1)) and x.state_open == "manual" and x, 15)
+    got = bench.wait_for(lambda: (x := bench.latest(1)) and x.pattern is not None and (
+        round(x.pattern.t_p_o_us), round(x.pattern.t_b_o_us), round(x.pattern.t_p_c_us),
+        round(x.pattern.t_b_c_us)) == want and x, 15)
+    assert got.state_close == "manual"
+    st = bench.status()
+    assert st.flags["ManualOverride"] and st.mode == "mixed"
+    others = next_cycles(bench, 2)[-1]
+    assert all(others.cylinder(c).state_open != "manual" for c in (2, 3, 4))
+    # far outside any safe limit: rejected and never applied
+    with pytest.raises(CommandRejected, match="rejected_invalid"):
+        bench.set_manual_pattern(1, 10, 2047, 10, 2047)
+    for c in next_cycles(bench, 5):
+        assert c.cylinder(1).pattern.t_b_o_us != 2047
+    assert bench.wait_for(lambda: bench.status().reject_counters.get("out_of_range", 0) >= 1, 15)
+    bench.clear_manual_pattern(1)
+    bench.wait_for(lambda: (x := bench.latest(1)) and x.state_open != "manual", 15)
+    bench.wait_for(lambda: not bench.status().flags["ManualOverride"], 15)
+
+
+def test_heartbeat_loss_safe_state_and_recovery(bench):
+    next_cycles(bench, 3)
+    bench.stop_heartbeat()
+    st = bench.wait_for(lambda: (s := bench.status()).state == "safe_state" and s, 15)
+    assert st.flags["HeartbeatLost"]
+    next_cycles(bench, 3)     # the engine keeps running
+    with pytest.raises(CommandRejected, match="rejected_state"):
+        bench.request_reinit()
+    bench.start_heartbeat()
+    st = bench.wait_for(lambda: (s := bench.status()).state != "safe_state" and s, 15)
+    assert not st.flags["HeartbeatLost"]
+    assert bench.ping().result == "accepted"
+    # the optimisers restart from the table after the safe state (reason fault)
+    bench.wait_for(lambda: all((r := bench.latest(c)) and r.reinit_reason_open == "fault"
+                               for c in (1, 2, 3, 4)), 15)
+    assert bench.request_reinit().result == "accepted"
+
+
+def test_invalid_requests_are_clear_errors(bench):
+    with pytest.raises(ValueError, match="n_engine_rpm"):
+        bench.set_operating_point(n_engine_rpm=9000)
+    st = next_cycles(bench, 2)[-1]           # nothing was sent: the engine still runs
+    assert len(st.cylinders) == 4
+    with pytest.raises(ValueError):
+        bench.set_mode("turbo")
+    with pytest.raises(ValueError):
+        bench.set_manual_pattern(5, 1, 1, 1, 1)
+    with pytest.raises(ValueError):
+        bench.set_manual_pattern(1, 9000, 1, 1, 1)
+    with pytest.raises(WaitTimeout):
+        bench.wait_for(lambda: False, 0.2)
+
+
+def test_flood_of_bad_frames_is_counted_and_the_ecu_keeps_running():
+    """10,000 frames/s for 2 s from a second sender (garbage, bad CRC, replays), seen
+    through the client: every one counted in ECU_RejectCounters, control goes on.
+
+    The replayed heartbeat resynchronises the ECU's counter check on every copy (the
+    contract's rule), so the real bench's heartbeats can fail it and the ECU may fall
+    back to its safe state meanwhile; it must recover once the flood stops."""
+    emu = InProcessEmulator()
+    bus, attacker = emu.bus(), emu.bus()
+    client = BenchClient(bus)
+    try:
+        client.set_operating_point(**OP)
+        client.clear_faults()
+        before = client.next_cycles(1, timeout_s=10)[0].engine_cycle
+        hb = client.contract.by_name["BENCH_Heartbeat"]
+        replay = can.Message(arbitration_id=hb.frame_id, is_extended_id=False,
+                             data=client.contract.encode("BENCH_Heartbeat", {
+                                 "HB_ProtocolVersion": 1, "HB_BenchTime_s": 0.0}, 7))
+        frames = [can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False),
+                  can.Message(arbitration_id=hb.frame_id, data=bytes(8), is_extended_id=False),
+                  can.Message(arbitration_id=hb.frame_id, data=bytes(5), is_extended_id=False),
+                  replay]
+        sent = 0
+        t0 = time.monotonic()
+        while sent < 20_000:            # at most 10,000 frames/s: >= 2 s
+            target = min(20_000, int((time.monotonic() - t0) * 10_000))
+            while sent < target:
+                attacker.send(frames[sent % len(frames)])
+                sent += 1
+            time.sleep(0.002)
+        assert time.monotonic() - t0 >= 2.0
+        st = client.wait_for(
+            lambda: (s := client.status()) and sum(s.reject_counters.values()) >= sent - 1
+            and len(s.reject_counters) == 6 and s, 20)
+        rc = st.reject_counters
+        # the replayed heartbeat: CRC-valid once (accepted or counter), then always counter
+        assert rc["unknown_id"] >= sent // 4 - 1 and rc["length"] >= sent // 4 - 1
+        assert rc["crc"] >= sent // 4 - 1 and rc["counter"] >= sent // 4 - 2
+        assert client.next_cycles(3, timeout_s=10)[-1].engine_cycle > before
+        client.wait_for(lambda: client.status().state in ("running", "degraded"), 15)
+        assert client.ping().result == "accepted"
+        assert emu.node.stats.cycles > 0 and emu.thread.is_alive()
+    finally:
+        client.close()
+        bus.shutdown()
+        attacker.shutdown()
+        emu.close()
+
+
+# ----------------------------------------------------------------------- no ECU
+
+def test_first_operating_point_must_define_the_engine():
+    with can.Bus(interface="virtual", channel=f"empty-{uuid.uuid4().hex}") as bus, \
+            BenchClient(bus, heartbeat=False) as client:
+        with pytest.raises(ValueError, match="first operating point"):
+            client.set_operating_point(u_supply_V=12.0)
+        with pytest.raises(ValueError, match="n_engine_rpm"):
+            client.set_operating_point(n_engine_rpm=-5, t_inj_us=4500)
+        assert client.frames_tx == 0
+
+
+def test_no_ecu_is_a_clear_error_within_2_s():
+    with can.Bus(interface="virtual", channel=f"empty-{uuid.uuid4().hex}") as bus, \
+            BenchClient(bus) as client:
+        calls = [lambda: client.set_mode("off"), lambda: client.set_operating_point(**OP),
+                 lambda: next(client.cycle_reports()),
+                 lambda: client.wait_for(lambda: client.latest(1), 30)]
+        errors, times = [None] * len(calls), [None] * len(calls)
+
+        def call(k):
+            t0 = time.monotonic()
+            try:
+                calls[k]()
+            except Exception as exc:  # noqa: BLE001 - checked below
+                errors[k] = exc
+            times[k] = time.monotonic() - t0
+
+        threads = [threading.Thread(target=call, args=(k,)) for k in range(len(calls))]
+        for t in threads:
+            t.start()
+        t0 = time.monotonic()
+        with pytest.raises(NoEcuResponse, match="no ECU answering"):
+            client.status()
+        assert time.monotonic() - t0 < 2.0
+        for t in threads:
+            t.join(timeout=5)
+        for exc, dt in zip(errors, times):
+            assert isinstance(exc, NoEcuResponse) and "no ECU answering" in str(exc), exc
+            assert dt < 2.0
+
+
+def test_emulator_process_dies_then_clear_error():
+    emu = SubprocessEmulator()
+    bus = emu.bus()
+    client = BenchClient(bus)
+    try:
+        client.set_operating_point(**OP)
+        emu.proc.kill()
+        emu.proc.wait()
+        t0 = time.monotonic()
+        with pytest.raises(NoEcuResponse):
+            client.ping()
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        client.close()
+        try:
+            bus.shutdown()
+        except OSError:            # python-can-remote: the peer is gone
+            can.BusABC.shutdown(bus)   # mark it shut down, or __del__ tries again
+        emu.close()
+
+
+# ---------------------------------------------------------------------- the process
+
+def test_cli_ends_by_itself_after_n_cycles(caplog):
+    caplog.set_level(logging.INFO)
+    assert cli.main(["--interface", "virtual", "--channel", uuid.uuid4().hex, "--fast",
+                     "--cycles", "20"]) == 0
+    assert "stopped after 20 cycles" in caplog.text
+
+
+def test_cli_usage_and_bus_errors_have_exit_codes_and_one_message(capsys, monkeypatch, tmp_path):
+    assert cli.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "Exit codes" in out and "--serve-remote" in out and "--channel" in out
+    for args in (["--speed", "0", "-i", "virtual"], ["--bogus"], ["--cycles", "x"],
+                 ["-i", "virtual", "--serve-remote", "0.0.0.0:1"],
+                 ["-i", "virtual", "--serve-remote", "127.0.0.1"],
+                 ["-i", "udp_multicast"],
+                 ["-i", "socketcan", "-c", "can0", "--serve-remote"]):
+        assert cli.main(args) == 2, args
+        err = capsys.readouterr().err
+        assert "error" in err and "Traceback" not in err, (args, err)
+    for k in [k for k in os.environ if k.startswith("CAN_")]:
+        monkeypatch.delenv(k)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert cli.main(["--duration", "1"]) == 2
+    assert "no usable CAN interface" in capsys.readouterr().err
+    assert cli.main(["-i", "socketcan", "-c", "nosuchcan0", "--duration", "1"]) == 3
+    err = capsys.readouterr().err
+    assert "cannot open CAN bus" in err and "Traceback" not in err
+
+
+def test_cli_honours_can_interface_environment_variables(monkeypatch, caplog):
+    caplog.set_level(logging.INFO)
+    channel = f"from-env-{uuid.uuid4().hex[:6]}"
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", channel)
+    assert cli.main(["--cycles", "3", "--fast"]) == 0
+    assert channel in caplog.text and "stopped after 3 cycles" in caplog.text
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_cli_process_stops_cleanly_on_signals(sig):
+    emu = SubprocessEmulator()
+    bus = emu.bus()                 # a connected remote client must not block the shutdown
+    emu.proc.send_signal(sig)
+    assert emu.proc.wait(timeout=10) == 0
+    try:
+        bus.shutdown()
+    except OSError:
+        can.BusABC.shutdown(bus)
+    rc = emu.close()
+    assert rc == 0 and "Traceback" not in emu.stderr
