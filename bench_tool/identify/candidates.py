@@ -1,0 +1,227 @@
+"""Test candidate effects: extend the model by one effect, fit, judge on held-out data.
+
+Each candidate is an effect of the plant's library with one strength
+parameter. Testing it:
+
+1. a coarse scan of the strength (baseline parameters as fitted) gives a
+   start value and the effect's sensitivity column (for the score test and
+   for choosing the key parameters);
+2. least squares on the strength plus the baseline parameters (all of them
+   by default: the baseline fit has absorbed the effect into several of
+   them, and a refit of only the most collinear few was measured to stall
+   far from the truth), starting from the baseline fit; with ``n_key`` set,
+   only the ``n_key`` baseline parameters whose sensitivity is most
+   collinear with the effect's;
+3. the held-out residual is compared with the current model's: relative
+   gain in normalised SSE, a test of that gain against the measurement noise
+   (:func:`noise_test`), a Diebold-Mariano test of the per-sample squared
+   errors (reported), and the change of BIC / AIC on the training data.
+
+:func:`accept` is the rule: gain >= ``min_gain``, noise-test p-value <
+``alpha`` and BIC lower. An effect that fails any of them is not added.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy import stats
+
+from ecu_emulator.plant import EFFECTS
+
+from .fit import FitResult, Objective, Progress, Residual, fit, information_criteria
+from .metrics import diebold_mariano, effective_n_pooled
+
+SCAN = (0.1, 0.3, 0.6, 1.0, 2.0)   #: start strengths, multiples of the typical range's top
+
+
+@dataclass
+class CandidateResult:
+    """One candidate tested on top of a model."""
+
+    name: str
+    round: int
+    strength: float
+    ci95: tuple[float, float]
+    unit: str
+    key_params: tuple[str, ...]
+    score: float                    #: linearised share of training SSE (score test)
+    train_sse: float
+    val_sse: float
+    val_gain: float                 #: 1 - val_sse / val_sse of the model it extends
+    noise_z: float
+    noise_p: float
+    dm_stat: float
+    dm_p: float
+    delta_bic: float
+    delta_aic: float
+    accepted: bool = False
+    reason: str = ""
+    fit: FitResult | None = field(default=None, repr=False)
+    val_residual: Residual | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("fit", "val_residual")}
+
+
+@dataclass(frozen=True)
+class CandidateOptions:
+    n_key: int | None = None
+    max_iter: int = 15
+    min_gain: float = 0.05
+    alpha: float = 0.01
+
+
+def losses(res: Residual) -> list[np.ndarray]:
+    """Per-sample squared normalised residuals, one array per event and channel."""
+    return [s * s for s in res.current + res.lift if s.size]
+
+
+def noise_test(res_a: Residual, res_b: Residual) -> tuple[float, float]:
+    """Is model b's held-out SSE lower than model a's by more than the noise explains?
+
+    With y = f + n (n white, unit variance in normalised units) and both
+    residuals on the same samples, SSE_a - SSE_b = sum (r_a - r_b)(r_a + r_b)
+    has, given f, the noise part -2 sum (r_a - r_b) n: standard deviation
+    2 sqrt(sum (r_a - r_b)^2). It is inflated by b's residual variance (when
+    above 1) and by n / n_eff of b's residual (coloured noise). Returns
+    (z, one-sided p-value).
+    """
+    ra, rb = res_a.vector(), res_b.vector()
+    if ra.size == 0 or ra.size != rb.size:
+        return math.nan, math.nan
+    d_sse = float(ra @ ra - rb @ rb)
+    diff = ra - rb
+    dd = float(diff @ diff)
+    if dd <= 0:
+        return 0.0, 0.5
+    s2b = max(1.0, float(rb @ rb) / rb.size)
+    n_eff = effective_n_pooled(res_b.segments())
+    kappa = rb.size / max(n_eff, 1.0)
+    z = d_sse / (2.0 * math.sqrt(dd * s2b * kappa))
+    return z, float(stats.norm.sf(z))
+
+
+def scan_strength(obj: Objective, values: Mapping[str, float], name: str) -> tuple[float, float, np.ndarray, float]:
+    """(best start strength, its SSE, sensitivity column d r / d z at the smallest step, z step)."""
+    space = obj.space
+    key = f"effect.{name}"
+    spec = space.specs[key]
+    typical_hi = EFFECTS[name].typical[1]
+    strengths = [min(f * typical_hi, spec.hi) for f in SCAN]
+    sets = [dict(values) | {key: 0.0}] + [dict(values) | {key: s} for s in strengths]
+    res = obj.residuals(sets)
+    sse = [r.sse for r in res]
+    best = int(np.argmin(sse))
+    z1 = spec.to_z(strengths[0]) - spec.to_z(0.0)
+    col = (res[1].vector() - res[0].vector()) / z1
+    # no scanned strength beats "off": start just above 0 (next to the current model)
+    start = strengths[best - 1] if best > 0 else 0.1 * strengths[0]
+    return start, sse[best], col, z1
+
+
+def key_parameters(J_base: np.ndarray, names: Sequence[str], col: np.ndarray, n_key: int) -> list[str]:
+    """The baseline parameters whose sensitivity is most collinear with ``col``."""
+    if not len(names) or n_key <= 0:
+        return []
+    norms = np.linalg.norm(J_base, axis=0) * (np.linalg.norm(col) or 1.0)
+    cos = np.abs(J_base.T @ col) / np.where(norms > 0, norms, np.inf)
+    order = np.argsort(-cos)
+    return [names[j] for j in order[:n_key] if cos[j] > 0]
+
+
+def test_candidate(name: str, round_no: int, train: Objective, val: Objective,
+                   current: FitResult, current_val: Residual, score: float,
+                   col: np.ndarray, start_strength: float, opts: CandidateOptions,
+                   progress: Progress | None = None,
+                   prior_start: Mapping[str, float] | None = None) -> CandidateResult:
+    """Fit candidate ``name`` on top of the model ``current`` (whose space already holds the effect).
+
+    Two starts: the current fit with the scanned strength, and (when given)
+    ``prior_start`` with the effect at the middle of its typical range; the
+    baseline may have absorbed the effect so completely (e.g. leakage into
+    turns and gap area) that the path from its solution ends next to 0.
+    The better training fit counts.
+    """
+    space = train.space
+    key = f"effect.{name}"
+    if opts.n_key is None:
+        keys = list(current.names)
+    else:
+        keys = key_parameters(current.jac, current.names, col, opts.n_key)
+    starts = [dict(current.values) | {key: start_strength}]
+    if prior_start is not None:
+        lo, hi = EFFECTS[name].typical
+        starts.append(dict(current.values) | dict(prior_start) | {key: 0.5 * (lo + hi)})
+    res = None
+    for k, start in enumerate(starts):
+        r = fit(train, [key] + keys, start=start, max_iter=opts.max_iter, progress=progress,
+                label=f"  candidate {name}" + (" (from the prior)" if k else ""))
+        if res is None or r.sse < res.sse:
+            res = r
+    val_res = val.at(res.values)
+    val_sse = val_res.sse
+    gain = 1.0 - val_sse / current_val.sse if current_val.sse > 0 else 0.0
+    dm, p = diebold_mariano(losses(current_val), losses(val_res))
+    nz, np_ = noise_test(current_val, val_res)
+    n = res.n_obs
+    n_eff = res.n_eff
+    _, bic_c = information_criteria(res.sse, n, n_eff, 1)
+    _, bic_0 = information_criteria(current.sse, n, n_eff, 0)
+    aic_c, _ = information_criteria(res.sse, n, n_eff, 1)
+    aic_0, _ = information_criteria(current.sse, n, n_eff, 0)
+    return CandidateResult(
+        name=name, round=round_no, strength=res.values[key], ci95=res.ci95[key],
+        unit=space.specs[key].unit, key_params=tuple(keys), score=score, train_sse=res.sse,
+        val_sse=val_sse, val_gain=gain, noise_z=nz, noise_p=np_, dm_stat=dm, dm_p=p, delta_bic=bic_c - bic_0,
+        delta_aic=aic_c - aic_0, fit=res, val_residual=val_res)
+
+
+def accept(c: CandidateResult, opts: CandidateOptions) -> tuple[bool, str]:
+    """The rule for adding an effect; returns (accepted, reason)."""
+    if not math.isfinite(c.val_gain) or c.val_gain < opts.min_gain:
+        return False, (f"held-out SSE {'+' if c.val_gain < 0 else '-'}{abs(100 * c.val_gain):.1f} %: "
+                       f"below the {100 * opts.min_gain:.0f} % needed")
+    if not (c.noise_p < opts.alpha):
+        return False, f"held-out gain not significant against the noise (p = {c.noise_p:.2g})"
+    if not c.delta_bic < 0:
+        return False, f"BIC does not fall (dBIC = {c.delta_bic:+.1f})"
+    if c.strength <= 0:
+        return False, "fitted strength is 0"
+    return True, (f"held-out SSE -{100 * c.val_gain:.1f} %, noise test p = {c.noise_p:.2g}, "
+                  f"dBIC = {c.delta_bic:+.1f}")
+
+
+def rejudge(c: CandidateResult, current: FitResult, current_val: Residual,
+            opts: CandidateOptions) -> tuple[bool, str]:
+    """Apply :func:`accept` to candidate ``c`` against another (better) current model."""
+    gain = 1.0 - c.val_sse / current_val.sse if current_val.sse > 0 else 0.0
+    nz, np_ = noise_test(current_val, c.val_residual)
+    n, n_eff = c.fit.n_obs, c.fit.n_eff
+    _, bic_c = information_criteria(c.train_sse, n, n_eff, 1)
+    _, bic_0 = information_criteria(current.sse, n, n_eff, 0)
+    probe = CandidateResult(**{**c.__dict__, "val_gain": gain, "noise_z": nz, "noise_p": np_,
+                               "delta_bic": bic_c - bic_0})
+    return accept(probe, opts)
+
+
+def compare(with_state, without_state, extra_params: int,
+            opts: CandidateOptions) -> tuple[bool, str]:
+    """The rule of :func:`accept` for two fitted models (``.fit`` and ``.val_residual``):
+    does the one with ``extra_params`` more parameters pay on held-out data?"""
+    f1, f0 = with_state.fit, without_state.fit
+    r1, r0 = with_state.val_residual, without_state.val_residual
+    gain = 1.0 - r1.sse / r0.sse if r0.sse > 0 else 0.0
+    _, p = noise_test(r0, r1)
+    _, bic_1 = information_criteria(f1.sse, f1.n_obs, f1.n_eff, extra_params)
+    _, bic_0 = information_criteria(f0.sse, f1.n_obs, f1.n_eff, 0)
+    if not (gain >= opts.min_gain):
+        return False, f"held-out SSE {-100 * gain:+.1f} %"
+    if not p < opts.alpha:
+        return False, f"held-out gain not significant (p = {p:.2g})"
+    if not bic_1 < bic_0:
+        return False, f"dBIC = {bic_1 - bic_0:+.1f}"
+    return True, f"held-out SSE {-100 * gain:+.1f} %, p = {p:.2g}, dBIC = {bic_1 - bic_0:+.1f}"

@@ -1,0 +1,76 @@
+"""Run the model for many parameter sets over many measured events, in few batch calls.
+
+``simulate_batch`` shares one set of B-H curves and one effect tuple per call;
+the parameter sets of a finite-difference Jacobian differ mostly in other
+parameters, so they are grouped by (B-H, effects, sample rate) and each group
+is one parallel call. The prediction is sampled at the measured times.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ecu_emulator.plant import Trace, simulate_batch
+
+from .events import EventSetup
+from .model import ModelSpace
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The model at one event: current and lift at the measured times, and the full trace."""
+
+    i_A: np.ndarray
+    lift_m: np.ndarray
+    trace: Trace
+
+
+def sample_trace(trace: Trace, setup: EventSetup, column: np.ndarray) -> np.ndarray:
+    """A trace column at the measured sample times (0 before switch-on)."""
+    if setup.index is not None:
+        idx = np.minimum(setup.index, column.size - 1)
+        return column[idx]
+    out = np.interp(setup.t_s, trace.t_s, column)
+    out[setup.t_s < 0] = 0.0
+    return out
+
+
+def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
+                 setups: Sequence[EventSetup]) -> list[list[Prediction]]:
+    """Predictions ``[k][e]`` for value set k at event e."""
+    jobs: dict[tuple, list[tuple[int, int]]] = {}
+    built: list = []
+    for k, vals in enumerate(value_sets):
+        params = space.build_params(vals)
+        effects = space.build_effects(vals)
+        built.append((params, effects))
+        for e, s in enumerate(setups):
+            key = (space.bh_key(vals), tuple((x.name, x.strength) for x in effects), s.sim_rate_hz)
+            jobs.setdefault(key, []).append((k, e))
+    out: list[list[Prediction | None]] = [[None] * len(setups) for _ in value_sets]
+    for key, members in jobs.items():
+        plist, ops, pats = [], [], []
+        for k, e in members:
+            params, _ = built[k]
+            s = setups[e]
+            if params.power_stage.sense_stage != s.sense_stage:
+                params = params.with_changes(**{"power_stage.sense_stage": s.sense_stage})
+            plist.append(params)
+            ops.append(s.op)
+            pats.append(s.pattern)
+        effects = built[members[0][0]][1]
+        traces = simulate_batch(plist, ops, pats, effects=effects, sample_rate_hz=key[2])
+        for (k, e), tr in zip(members, traces):
+            s = setups[e]
+            out[k][e] = Prediction(sample_trace(tr, s, tr.i_coil_A),
+                                   sample_trace(tr, s, tr.lift_m), tr)
+    return out  # type: ignore[return-value]
+
+
+def predict(space: ModelSpace, values: Mapping[str, float] | None,
+            setups: Sequence[EventSetup]) -> list[Prediction]:
+    """Predictions at every event for one set of values (default: the space's own)."""
+    return predict_many(space, [space.values if values is None else values], setups)[0]
