@@ -8,22 +8,395 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
+import can
+import can.cli
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NO_ECU = 0, 1, 2, 3
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeRemainingColumn(), console=console, transient=True)
+
+
+def _open_bus(args: argparse.Namespace, console: Console) -> can.BusABC | None:
+    """The bus from python-can's own arguments, config files and environment."""
+    try:
+        return can.cli.create_bus_from_namespace(args)
+    except Exception as exc:  # python-can raises many types for an unavailable bus
+        console.print(f"[red]cannot open the CAN bus: {exc}[/red]")
+        return None
+
+
+def _cmd_record(args: argparse.Namespace, console: Console) -> int:
+    from .recording import RecordingError, check_format, record
+    try:
+        check_format(args.file, for_writing=True)
+    except RecordingError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
+    bus = _open_bus(args, console)
+    if bus is None:
+        return EXIT_NO_ECU
+    try:
+        console.print(f"recording to {args.file} (Ctrl-C to stop)")
+        stats = record(bus, args.file, duration_s=args.duration, max_frames=args.max_frames)
+    except RecordingError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        console.print("stopped")
+        return EXIT_OK
+    finally:
+        bus.shutdown()
+    console.print(f"{stats.frames} frames in {stats.duration_s:.1f} s written to {stats.path}")
+    return EXIT_OK
+
+
+def _cmd_replay(args: argparse.Namespace, console: Console) -> int:
+    from .recording import RecordingError, read_frames, replay
+    try:
+        frames = read_frames(args.file)
+    except RecordingError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
+    bus = _open_bus(args, console)
+    if bus is None:
+        return EXIT_NO_ECU
+    try:
+        with _progress(console) as progress:
+            task = progress.add_task(f"replaying {args.file}", total=len(frames))
+            sent = replay(frames, bus, speed=None if args.fast else args.speed,
+                          on_frame=lambda n: progress.update(task, completed=n))
+    except KeyboardInterrupt:
+        console.print("stopped")
+        return EXIT_OK
+    except can.CanError as exc:
+        console.print(f"[red]sending failed: {exc}[/red]")
+        return EXIT_FAILED
+    finally:
+        bus.shutdown()
+    console.print(f"{sent} frames replayed")
+    return EXIT_OK
+
+
+def _load_dbc(args: argparse.Namespace, console: Console):
+    import cantools
+    from .client import find_dbc
+    try:
+        return cantools.database.load_file(str(find_dbc(args.dbc)), strict=True)
+    except (FileNotFoundError, OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        console.print(f"[red]cannot load the DBC: {exc}[/red]")
+        return None
+
+
+def _cmd_decode(args: argparse.Namespace, console: Console) -> int:
+    import json
+    from .recording import RecordingError, decode_frames, read_frames
+    try:
+        frames = read_frames(args.file)
+    except RecordingError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
+    db = _load_dbc(args, console)
+    if db is None:
+        return EXIT_USAGE
+    n_bad = 0
+    for fr in decode_frames(frames, db):
+        if fr.error:
+            n_bad += 1
+        if args.json:
+            print(json.dumps({"t": fr.timestamp, "id": fr.arbitration_id, "name": fr.name,
+                              "signals": {k: (v if isinstance(v, (int, float)) else str(v))
+                                          for k, v in (fr.signals or {}).items()},
+                              "error": fr.error, "data": fr.data.hex()}))
+        elif fr.error:
+            print(f"{fr.timestamp:14.6f} 0x{fr.arbitration_id:03X} {fr.name or '?'}: {fr.error} "
+                  f"[{fr.data.hex(' ')}]")
+        else:
+            sig = " ".join(f"{k}={v}" for k, v in fr.signals.items())
+            print(f"{fr.timestamp:14.6f} 0x{fr.arbitration_id:03X} {fr.name}: {sig}")
+    if not args.json:
+        console.print(f"{len(frames)} frames, {n_bad} not decodable through the DBC")
+    return EXIT_OK
+
+
+def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
+    from .recording import RecordingError, decode_frames, read_frames
+    from .recording_plot import collect, plot_recording
+    try:
+        frames = read_frames(args.file)
+    except RecordingError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
+    db = _load_dbc(args, console)
+    if db is None:
+        return EXIT_USAGE
+    series = collect(decode_frames(frames, db))
+    if not series:
+        console.print(f"[red]{args.file}: no per-injection reports (ECU_Energy, ECU_PulsePattern) in it[/red]")
+        return EXIT_FAILED
+    for path in plot_recording(series, args.out_dir):
+        console.print(f"wrote {path}")
+    return EXIT_OK
 
 
 def _cmd_demo(args: argparse.Namespace, console: Console) -> int:
     from . import plant_demo
-    return plant_demo.run(Path(args.out_dir), console)
+    from .demo import DemoConfig, run
+    code = run(DemoConfig(out_dir=Path(args.out_dir), speed=args.speed,
+                          live=None if not args.plain else False), console)
+    # the simulated transients of one event, like the paper's Figs. 6 and 8
+    return code or plant_demo.run(Path(args.out_dir), console)
+
+
+def _with_client(args: argparse.Namespace, console: Console, work) -> int:
+    """Open the bus and a BenchClient, run ``work(client)``; map bench errors to exit codes."""
+    from .client import BenchClient, BenchError, CommandRejected, NoEcuResponse
+    bus = _open_bus(args, console)
+    if bus is None:
+        return EXIT_NO_ECU
+    try:
+        with BenchClient(bus, args.dbc, response_timeout_s=args.timeout) as client:
+            return int(work(client) or 0)
+    except NoEcuResponse as exc:
+        console.print(f"[red]no ECU answering: {exc}[/red]")
+        return EXIT_NO_ECU
+    except CommandRejected as exc:
+        console.print(f"[red]rejected by the ECU: {exc}[/red]")
+        return EXIT_FAILED
+    except (BenchError, ValueError) as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
+    except FileNotFoundError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
+    finally:
+        bus.shutdown()
+
+
+def _cmd_set(args: argparse.Namespace, console: Console) -> int:
+    values = {k: getattr(args, k) for k in ("n_engine_rpm", "t_inj_us", "u_supply_V", "p_gas_bar",
+                                            "T_coil_degC") if getattr(args, k) is not None}
+    if not values:
+        console.print("[red]set: give at least one of --rpm --t-inj --supply --gas --temp[/red]")
+        return EXIT_USAGE
+
+    def work(client):
+        client.set_operating_point(**values)
+        console.print("operating point acknowledged (ECU running): "
+                      + ", ".join(f"{k}={v:g}" for k, v in values.items()))
+    return _with_client(args, console, work)
+
+
+def _cmd_reinit(args: argparse.Namespace, console: Console) -> int:
+    def work(client):
+        ack = client.request_reinit(args.cylinder, args.stop)
+        console.print(f"reinitialisation acknowledged (seq {ack.seq_no}, {ack.latency_s * 1e3:.0f} ms)")
+    return _with_client(args, console, work)
+
+
+def _cmd_mode(args: argparse.Namespace, console: Console) -> int:
+    def work(client):
+        ack = client.set_mode(args.mode)
+        console.print(f"mode {args.mode} acknowledged (seq {ack.seq_no})")
+    return _with_client(args, console, work)
+
+
+def _cmd_pattern(args: argparse.Namespace, console: Console) -> int:
+    def work(client):
+        if args.clear:
+            client.clear_manual_pattern(args.cylinder)
+            console.print("manual override cleared")
+            return EXIT_OK
+        if None in (args.t_p_o, args.t_b_o, args.t_p_c, args.t_b_c):
+            console.print("[red]pattern: give --t-p-o --t-b-o --t-p-c --t-b-c (us) or --clear[/red]")
+            return EXIT_USAGE
+        client.set_manual_pattern(args.cylinder, args.t_p_o, args.t_b_o, args.t_p_c, args.t_b_c)
+        console.print("manual pattern accepted")
+        return EXIT_OK
+    return _with_client(args, console, work)
+
+
+def _cmd_scenario(args: argparse.Namespace, console: Console) -> int:
+    from .scenario import ScenarioError, ScenarioRunner, load_scenario, report_table
+    try:
+        scenario = load_scenario(args.file)
+    except ScenarioError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
+
+    def work(client):
+        with _progress(console) as progress:
+            task = progress.add_task(f"scenario {scenario.name}", total=len(scenario.steps))
+            runner = ScenarioRunner(client, on_progress=lambda i, s: progress.update(
+                task, completed=i - 1, description=f"{scenario.name}: {s}"))
+            report = runner.run(scenario)
+            progress.update(task, completed=len(scenario.steps))
+        console.print(report_table(report))
+        return EXIT_OK if report.ok else EXIT_FAILED
+    if args.embedded:
+        return _embedded(args, console, work)
+    return _with_client(args, console, work)
+
+
+def _embedded(args: argparse.Namespace, console: Console, work) -> int:
+    """Run ``work(client)`` against an emulator started in this process on a virtual bus."""
+    import threading
+    import uuid
+
+    from ecu_emulator.can_node import CanNode
+    from ecu_emulator.ecu import Ecu, EcuConfig
+
+    from .client import BenchClient, BenchError, CommandRejected, NoEcuResponse
+    channel = f"bench-embedded-{uuid.uuid4().hex[:8]}"
+    stop = threading.Event()
+    with can.Bus(interface="virtual", channel=channel) as ecu_bus, \
+            can.Bus(interface="virtual", channel=channel) as bench_bus:
+        node = CanNode(Ecu(EcuConfig(), seed=args.seed), ecu_bus)
+        thread = threading.Thread(target=node.run, args=(stop,), kwargs={"speed": args.speed},
+                                  daemon=True)
+        thread.start()
+        try:
+            with BenchClient(bench_bus, args.dbc, response_timeout_s=args.timeout) as client:
+                return int(work(client) or 0)
+        except NoEcuResponse as exc:
+            console.print(f"[red]no ECU answering: {exc}[/red]")
+            return EXIT_NO_ECU
+        except CommandRejected as exc:
+            console.print(f"[red]rejected by the ECU: {exc}[/red]")
+            return EXIT_FAILED
+        except BenchError as exc:
+            console.print(f"[red]{exc}[/red]")
+            return EXIT_FAILED
+        finally:
+            stop.set()
+            thread.join(timeout=5.0)
+
+
+def _cmd_monitor(args: argparse.Namespace, console: Console) -> int:
+    from rich.live import Live
+
+    from .dashboard import DashboardModel, render, render_text
+
+    def work(client):
+        model = DashboardModel(client, bitrate=float(args.bitrate or 500_000)).start()
+        t0 = time.monotonic()
+        try:
+            if console.is_terminal and not args.plain:
+                with Live(render(model.snapshot()), console=console, refresh_per_second=args.rate) as live:
+                    while args.duration is None or time.monotonic() - t0 < args.duration:
+                        time.sleep(1.0 / args.rate)
+                        live.update(render(model.snapshot()))
+            else:
+                while args.duration is None or time.monotonic() - t0 < args.duration:
+                    time.sleep(1.0)
+                print(render_text(model.snapshot()))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            model.stop()
+        return EXIT_OK
+    return _embedded(args, console, work) if args.embedded else _with_client(args, console, work)
+
+
+def _cmd_interactive(args: argparse.Namespace, console: Console) -> int:
+    from .interactive import BenchApp
+
+    def work(client):
+        BenchApp(client, record_path=args.record_to).run()
+        return EXIT_OK
+    return _embedded(args, console, work) if args.embedded else _with_client(args, console, work)
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="bench-tool", description="Bench tool for CNG injector ECUs.")
     sub = ap.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="run the demo on the embedded default injector")
+    demo = sub.add_parser("demo", help="emulator + bench in this process on a virtual bus: "
+                                       "a scripted session with the live view")
     demo.add_argument("--out-dir", default="results/demo", help="where plots and recordings go")
+    demo.add_argument("--speed", type=float, default=1.0, help="emulated s per wall-clock s")
+    demo.add_argument("--plain", action="store_true", help="plain-text summary, no live view")
     demo.set_defaults(handler=_cmd_demo)
+
+    def bench_command(name: str, help_text: str, embedded: bool = False) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text)
+        p.add_argument("--dbc", help="DBC file (default: the project's dbc/cng_injector.dbc)")
+        p.add_argument("--timeout", type=float, default=1.5,
+                       help="seconds to wait for the ECU before giving up")
+        can.cli.add_bus_arguments(p)
+        if embedded:
+            p.add_argument("--embedded", action="store_true",
+                           help="start an emulator in this process on a virtual bus")
+            p.add_argument("--speed", type=float, default=None,
+                           help="embedded emulator: emulated s per wall-clock s (default: as fast as possible)")
+            p.add_argument("--seed", type=int, default=0)
+        return p
+
+    p = bench_command("set", "set the operating point and wait until the ECU runs it "
+                           "(a bench that has not set one yet must give --rpm and --t-inj)")
+    p.add_argument("--rpm", dest="n_engine_rpm", type=float)
+    p.add_argument("--t-inj", dest="t_inj_us", type=float, help="injection duration [us]")
+    p.add_argument("--supply", dest="u_supply_V", type=float, help="[V]")
+    p.add_argument("--gas", dest="p_gas_bar", type=float, help="[bar]")
+    p.add_argument("--temp", dest="T_coil_degC", type=float, help="coil temperature [degC]")
+    p.set_defaults(handler=_cmd_set)
+    p = bench_command("reinit", "reinitialise optimisers from the look-up table")
+    p.add_argument("--cylinder", type=int, choices=(1, 2, 3, 4))
+    p.add_argument("--stop", choices=("opening", "closing", "both"))
+    p.set_defaults(handler=_cmd_reinit)
+    p = bench_command("mode", "switch the control mode")
+    p.add_argument("mode", choices=("closed_loop_2d", "closed_loop_1d", "table_only", "off"))
+    p.set_defaults(handler=_cmd_mode)
+    p = bench_command("pattern", "manual pulse-pattern override (us), or --clear")
+    p.add_argument("--cylinder", type=int, choices=(1, 2, 3, 4))
+    for flag in ("--t-p-o", "--t-b-o", "--t-p-c", "--t-b-c"):
+        p.add_argument(flag, type=float)
+    p.add_argument("--clear", action="store_true")
+    p.set_defaults(handler=_cmd_pattern)
+    p = bench_command("scenario", "run a TOML scenario; exit code says whether every expectation held",
+                      embedded=True)
+    p.add_argument("file")
+    p.set_defaults(handler=_cmd_scenario)
+    p = bench_command("monitor", "live dashboard of all optimisers", embedded=True)
+    p.add_argument("--rate", type=float, default=4.0, help="redraws per second")
+    p.add_argument("--duration", type=float, help="end after this many seconds")
+    p.add_argument("--plain", action="store_true", help="print one text snapshot at the end")
+    p.set_defaults(handler=_cmd_monitor)
+    p = bench_command("interactive", "dashboard with keys and a command line (textual)", embedded=True)
+    p.add_argument("--record-to", default="session.blf", help="file for the record key")
+    p.set_defaults(handler=_cmd_interactive)
+
+    rec = sub.add_parser("record", help="record every frame on the bus (format by suffix)")
+    rec.add_argument("file", help="output: .asc, .blf, .csv, .log, .trc or .mf4 (with asammdf)")
+    rec.add_argument("--duration", type=float, help="stop after this many seconds")
+    rec.add_argument("--max-frames", type=int, help="stop after this many frames")
+    can.cli.add_bus_arguments(rec)
+    rec.set_defaults(handler=_cmd_record)
+
+    rep = sub.add_parser("replay", help="play a recording back onto a bus (python-can's formats)")
+    rep.add_argument("file")
+    rep.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
+    rep.add_argument("--fast", action="store_true", help="as fast as possible")
+    can.cli.add_bus_arguments(rep)
+    rep.set_defaults(handler=_cmd_replay)
+
+    dec = sub.add_parser("decode", help="print a recording decoded through the DBC")
+    dec.add_argument("file")
+    dec.add_argument("--dbc", help="DBC file (default: the project's dbc/cng_injector.dbc)")
+    dec.add_argument("--json", action="store_true", help="one JSON object per frame")
+    dec.set_defaults(handler=_cmd_decode)
+
+    plot = sub.add_parser("plot", help="PNG plots of energies and pulse patterns from a recording")
+    plot.add_argument("file")
+    plot.add_argument("--dbc")
+    plot.add_argument("--out-dir", default="results/plots")
+    plot.set_defaults(handler=_cmd_plot)
     try:
         from .identify_cli import add_identify_subcommands
     except ImportError:
