@@ -23,6 +23,7 @@ Everything lives in the object; no module-level mutable state.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import datetime as _dt
 import hashlib
@@ -256,6 +257,32 @@ class LookupTable:
                     weights.append(w)
         return corners, np.stack(weights, axis=1)
 
+    def _point_weights(self, u: float, p: float, T: float) -> list[tuple[tuple[int, int, int], float]]:
+        """The 8 (node index, trilinear weight) pairs of one point, clamped to the grid.
+
+        Plain floats: the controller looks up single points every cycle, where
+        numpy's per-call overhead on tiny arrays would cost more than the sums.
+        """
+        per_axis = []
+        for x, ax in zip((u, p, T), self._grid.axes):
+            n = ax.size
+            if n == 1:
+                per_axis.append(((0, 1.0),))
+                continue
+            x = min(max(x, float(ax[0])), float(ax[-1]))
+            i = min(max(bisect.bisect_right(ax.tolist(), x) - 1, 0), n - 2)
+            f = (x - float(ax[i])) / (float(ax[i + 1]) - float(ax[i]))
+            per_axis.append(((i, 1.0 - f), (i + 1, f)))
+        return [((iu, ip, it), wu * wp * wt) for iu, wu in per_axis[0] for ip, wp in per_axis[1]
+                for it, wt in per_axis[2]]
+
+    def _lookup_point(self, u: float, p: float, T: float, stop_index: int) -> np.ndarray:
+        out = np.zeros(2)
+        for node, w in self._point_weights(u, p, T):
+            if w:
+                out += w * self._values[node + (stop_index,)]
+        return out
+
     def lookup_many(self, points: np.ndarray) -> np.ndarray:
         """Vectorised interpolation: points (N, 3) of (U [V], p [bar],
         T [deg C]) -> (N, 2, 2) ``[stop, (t_p, t_b)]`` [s]."""
@@ -273,7 +300,10 @@ class LookupTable:
         """Base pattern ``[t_p, t_b]`` [s] (Eqs. 17-18) of one stop at an
         operating point; clamped to the grid outside it."""
         s = Stop(stop)
-        return self.lookup_many(np.array([[u_supply_V, p_gas_bar, coil_temp_C]]))[0, s.index]
+        u, p, T = float(u_supply_V), float(p_gas_bar), float(coil_temp_C)
+        if not (math.isfinite(u) and math.isfinite(p) and math.isfinite(T)):
+            raise ValueError("points must be finite (N, 3): u_supply_V, p_gas_bar, coil_temp_C")
+        return self._lookup_point(u, p, T, s.index)
 
     def base_values(self, op: Any, stop: Stop | str) -> np.ndarray:
         """:meth:`lookup` for an operating-point object (``u_supply_V``,
@@ -304,25 +334,23 @@ class LookupTable:
             raise ValueError("weight must be a finite number >= 0")
         u, p, T = (tuple(float(v) for v in op) if isinstance(op, (tuple, list, np.ndarray))
                    else _op_values(op))
-        pts = np.array([[u, p, T]])
-        corners, w = self._weights(pts)
-        w = w[0]
+        pairs = self._point_weights(u, p, T)
         eta = min(max(self.learning_rate * weight, 0.0), 1.0)
-        e = y - self.lookup_many(pts)[0, s.index]
-        norm = float(np.sum(w * w))
+        e = y - self._lookup_point(u, p, T, s.index)
+        norm = sum(w * w for _, w in pairs)
         if eta == 0.0 or norm == 0.0:
-            return self.lookup_many(pts)[0, s.index]
-        for c, sel in enumerate(corners):
-            if w[c] == 0.0:
+            return self._lookup_point(u, p, T, s.index)
+        for node3, w in pairs:
+            if w == 0.0:
                 continue
-            node = tuple(int(i[0]) for i in sel) + (s.index,)
-            new = self._values[node] + eta * w[c] * e / norm
+            node = node3 + (s.index,)
+            new = self._values[node] + eta * w * e / norm
             if self.max_deviation_s is not None:
                 o = self._original[node]
                 new = np.clip(new, o - self.max_deviation_s, o + self.max_deviation_s)
             self._values[node] = np.maximum(new, 0.0)
         self.n_learned += 1
-        return self.lookup_many(pts)[0, s.index]
+        return self._lookup_point(u, p, T, s.index)
 
     def reset(self) -> None:
         """Forget all learning: back to the original (calibrated) table."""
