@@ -21,7 +21,11 @@ Loopback only by default: ``--serve-remote`` binds 127.0.0.1 unless told
 otherwise, and any non-loopback address needs ``--allow-non-loopback``;
 ``udp_multicast`` needs ``hop_limit=0`` (frames never leave the host) unless
 ``--allow-non-loopback``. (python-can binds its multicast socket on all
-interfaces; with ``hop_limit=0`` nothing is sent off the host.)
+interfaces; with ``hop_limit=0`` nothing is sent off the host.) The remote
+server's trace web page refuses paths with ``..`` (python-can-remote 0.3
+would serve any file the process can read). Each remote client gets its own
+virtual bus on the emulator's channel; the client cannot choose another
+interface or channel.
 
 Timing: real time by default (engine cycles follow the engine speed);
 ``--speed X`` runs X times faster (or slower), ``--fast`` as fast as the CPU

@@ -380,6 +380,18 @@ def test_flood_of_bad_frames_is_counted_and_the_ecu_keeps_running():
         emu.close()
 
 
+def test_remote_server_does_not_serve_files_outside_its_web_folder(remote_emulator):
+    import http.client
+    host, port = re.match(r"ws://([\d.]+):(\d+)/", remote_emulator.url).groups()
+    for path in ("/../../../../../../../../etc/hostname", "/%2e%2e/%2e%2e/etc/hostname"):
+        conn = http.client.HTTPConnection(host, int(port), timeout=5)
+        conn.request("GET", path)
+        resp = conn.getresponse()
+        assert resp.status == 404, path
+        resp.read()
+        conn.close()
+
+
 # ----------------------------------------------------------------------- no ECU
 
 def test_first_operating_point_must_define_the_engine():
