@@ -95,19 +95,28 @@ def _load_dbc(args: argparse.Namespace, console: Console):
         return None
 
 
-def _cmd_decode(args: argparse.Namespace, console: Console) -> int:
-    import json
+def _read_and_decode(args: argparse.Namespace, console: Console):
+    """(frames, decoded frames) of ``args.file`` through the DBC, or None after one message."""
     from .recording import RecordingError, decode_frames, read_frames
     try:
         frames = read_frames(args.file)
     except RecordingError as exc:
         console.print(f"[red]{exc}[/red]")
-        return EXIT_USAGE
+        return None
     db = _load_dbc(args, console)
     if db is None:
+        return None
+    return frames, decode_frames(frames, db)
+
+
+def _cmd_decode(args: argparse.Namespace, console: Console) -> int:
+    import json
+    loaded = _read_and_decode(args, console)
+    if loaded is None:
         return EXIT_USAGE
+    frames, decoded = loaded
     n_bad = 0
-    for fr in decode_frames(frames, db):
+    for fr in decoded:
         if fr.error:
             n_bad += 1
         if args.json:
@@ -127,17 +136,11 @@ def _cmd_decode(args: argparse.Namespace, console: Console) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
-    from .recording import RecordingError, decode_frames, read_frames
     from .recording_plot import collect, plot_recording
-    try:
-        frames = read_frames(args.file)
-    except RecordingError as exc:
-        console.print(f"[red]{exc}[/red]")
+    loaded = _read_and_decode(args, console)
+    if loaded is None:
         return EXIT_USAGE
-    db = _load_dbc(args, console)
-    if db is None:
-        return EXIT_USAGE
-    series = collect(decode_frames(frames, db))
+    series = collect(loaded[1])
     if not series:
         console.print(f"[red]{args.file}: no per-injection reports (ECU_Energy, ECU_PulsePattern) in it[/red]")
         return EXIT_FAILED
@@ -155,12 +158,10 @@ def _cmd_demo(args: argparse.Namespace, console: Console) -> int:
     return code or plant_demo.run(Path(args.out_dir), console)
 
 
-def _with_client(args: argparse.Namespace, console: Console, work) -> int:
-    """Open the bus and a BenchClient, run ``work(client)``; map bench errors to exit codes."""
+def _run_client(bus: can.BusABC, args: argparse.Namespace, console: Console, work) -> int:
+    """Run ``work(client)`` with a BenchClient on ``bus``; bench errors become one message
+    and an exit code (3 no ECU, 1 rejected or failed, 2 bad input)."""
     from .client import BenchClient, BenchError, CommandRejected, NoEcuResponse
-    bus = _open_bus(args, console)
-    if bus is None:
-        return EXIT_NO_ECU
     try:
         with BenchClient(bus, args.dbc, response_timeout_s=args.timeout) as client:
             return int(work(client) or 0)
@@ -170,12 +171,21 @@ def _with_client(args: argparse.Namespace, console: Console, work) -> int:
     except CommandRejected as exc:
         console.print(f"[red]rejected by the ECU: {exc}[/red]")
         return EXIT_FAILED
-    except (BenchError, ValueError) as exc:
+    except BenchError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_FAILED
+    except (ValueError, FileNotFoundError) as exc:
         console.print(f"[red]{exc}[/red]")
         return EXIT_USAGE
-    except FileNotFoundError as exc:
-        console.print(f"[red]{exc}[/red]")
-        return EXIT_USAGE
+
+
+def _with_client(args: argparse.Namespace, console: Console, work) -> int:
+    """Open the bus from python-can's arguments and run ``work(client)`` on it."""
+    bus = _open_bus(args, console)
+    if bus is None:
+        return EXIT_NO_ECU
+    try:
+        return _run_client(bus, args, console, work)
     finally:
         bus.shutdown()
 
@@ -253,7 +263,6 @@ def _embedded(args: argparse.Namespace, console: Console, work) -> int:
     from ecu_emulator.can_node import CanNode
     from ecu_emulator.ecu import Ecu, EcuConfig
 
-    from .client import BenchClient, BenchError, CommandRejected, NoEcuResponse
     channel = f"bench-embedded-{uuid.uuid4().hex[:8]}"
     stop = threading.Event()
     with can.Bus(interface="virtual", channel=channel) as ecu_bus, \
@@ -263,17 +272,7 @@ def _embedded(args: argparse.Namespace, console: Console, work) -> int:
                                   daemon=True)
         thread.start()
         try:
-            with BenchClient(bench_bus, args.dbc, response_timeout_s=args.timeout) as client:
-                return int(work(client) or 0)
-        except NoEcuResponse as exc:
-            console.print(f"[red]no ECU answering: {exc}[/red]")
-            return EXIT_NO_ECU
-        except CommandRejected as exc:
-            console.print(f"[red]rejected by the ECU: {exc}[/red]")
-            return EXIT_FAILED
-        except BenchError as exc:
-            console.print(f"[red]{exc}[/red]")
-            return EXIT_FAILED
+            return _run_client(bench_bus, args, console, work)
         finally:
             stop.set()
             thread.join(timeout=5.0)
