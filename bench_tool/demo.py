@@ -16,6 +16,7 @@ summary of each phase. It ends by itself (well within a minute).
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 import uuid
@@ -67,6 +68,9 @@ def run(config: DemoConfig, console: Console) -> int:
 
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # The emulator's own log (overrun warnings when the host is busy) would
+    # scroll through the live view; its flags are on the dashboard anyway.
+    logging.getLogger("ecu_emulator").setLevel(logging.ERROR)
     rec_path = out / "demo.blf"
     channel = f"bench-demo-{uuid.uuid4().hex[:8]}"
     live = console.is_terminal if config.live is None else config.live
