@@ -73,7 +73,9 @@ class ParamSpec:
     def from_z(self, z: float) -> float:
         """Physical value of a natural-unit coordinate."""
         if self.log:
-            return self.prior * math.exp(z)
+            # an unidentifiable parameter's confidence bound may be astronomically
+            # wide; saturate instead of overflowing
+            return self.prior * math.exp(min(max(z, -700.0), 700.0))
         return self.prior + self.scale * z
 
     def z_bounds(self) -> tuple[float, float]:
