@@ -16,7 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ecu_emulator.plant.energy import EnergyWindow, window_start
+from ecu_emulator.plant.energy import EnergyWindow, window_integral, window_start
 
 from .evaluate import Prediction
 from .events import EventSetup
@@ -96,16 +96,6 @@ def energy_window(t_open_s: float | None) -> EnergyWindow:
     return w
 
 
-def _window_integral(t: np.ndarray, y: np.ndarray, a: float, b: float) -> float:
-    """Trapezoidal integral of sampled y over [a, b] (ends interpolated)."""
-    if b <= a:
-        return 0.0
-    inner = (t > a) & (t < b)
-    tt = np.concatenate([[a], t[inner], [b]])
-    yy = np.concatenate([[np.interp(a, t, y)], y[inner], [np.interp(b, t, y)]])
-    return float(np.trapezoid(yy, tt))
-
-
 def paired_energies(t: np.ndarray, x_meas: np.ndarray, x_model: np.ndarray, stroke: float,
                     t_off: float, stop: str, window: EnergyWindow) -> tuple[float, float]:
     """Bouncing energy (Eq. 15, as ``ecu_emulator.plant.energy``) of measurement and model
@@ -127,7 +117,7 @@ def paired_energies(t: np.ndarray, x_meas: np.ndarray, x_model: np.ndarray, stro
     out = []
     for x in (xm, xp):
         d = (stroke - x) if stop == "pole" else x
-        out.append(_window_integral(t, (d / stroke) ** 2, start, end) / window.t_window_s)
+        out.append(window_integral(t, (d / stroke) ** 2, start, end) / window.t_window_s)
     return out[0], out[1]
 
 

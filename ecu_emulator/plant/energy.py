@@ -58,7 +58,7 @@ def _first_crossing(t: np.ndarray, d: np.ndarray, level: float) -> float | None:
     return float(t[j - 1] + (t[j] - t[j - 1]) * (d0 - level) / (d0 - d1))
 
 
-def _integral(t: np.ndarray, y: np.ndarray, a: float, b: float) -> float:
+def window_integral(t: np.ndarray, y: np.ndarray, a: float, b: float) -> float:
     """Trapezoidal integral of sampled y over [a, b], interpolating at the ends."""
     if b <= a:
         return 0.0
@@ -98,4 +98,4 @@ def bouncing_energy(t_s: np.ndarray, lift_m: np.ndarray, stroke_m: float, t_off_
     if stop == "pole":
         end = min(end, t_off_s)
     end = min(end, float(t_s[-1]))
-    return _integral(t_s, (d / stroke_m) ** 2, start, end) / window.t_window_s
+    return window_integral(t_s, (d / stroke_m) ** 2, start, end) / window.t_window_s
