@@ -146,6 +146,26 @@ def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
         return EXIT_FAILED
     for path in plot_recording(series, args.out_dir):
         console.print(f"wrote {path}")
+    # one simulated event of the default injector with the last recorded pattern
+    # of the first cylinder, against no brake pulses (the paper's Figs. 6 and 8)
+    from ecu_emulator.plant import DrivePattern, default_injector, simulate_event
+
+    from .plots import plot_transients
+    cyl = min(series)
+    last = {k: series[cyl].array(k) for k in ("t_p_o_us", "t_b_o_us", "t_p_c_us", "t_b_c_us")}
+    if all(v.size for v in last.values()):
+        p = [float(last[k][-1]) * 1e-6 for k in ("t_p_o_us", "t_b_o_us", "t_p_c_us", "t_b_c_us")]
+        try:
+            braked = simulate_event(default_injector(), pattern=DrivePattern().with_brakes(*p))
+        except ValueError as exc:
+            console.print(f"no simulated event: the recorded pattern does not fit the default pulse ({exc})")
+        else:
+            free = simulate_event(default_injector())
+            path = plot_transients([free, braked], ["without brake pulses",
+                                                    f"last recorded pattern of cylinder {cyl}"],
+                                   Path(args.out_dir) / "transients.png",
+                                   title="Simulated event of the default injector")
+            console.print(f"wrote {path}")
     return EXIT_OK
 
 

@@ -101,23 +101,20 @@ def read_frames(path: str | Path) -> list[can.Message]:
 def replay(frames: list[can.Message], bus: can.BusABC, speed: float | None = 1.0,
            on_frame: Callable[[int], None] | None = None,
            stop: threading.Event | None = None) -> int:
-    """Send recorded frames onto ``bus``, keeping their timing scaled by ``speed``
-    (``None``: as fast as possible). Returns the number of frames sent."""
+    """Send recorded frames onto ``bus`` with python-can's ``MessageSync`` (the
+    player's timing), their time scaled by ``speed`` (``None``: as fast as
+    possible). Returns the number of frames sent."""
     stop = stop or threading.Event()
+    t0 = frames[0].timestamp if frames else 0.0
+    scaled = [can.Message(timestamp=t0 + (m.timestamp - t0) / (speed or 1.0),
+                          arbitration_id=m.arbitration_id, data=m.data, dlc=m.dlc,
+                          is_extended_id=m.is_extended_id, is_remote_frame=m.is_remote_frame,
+                          is_fd=m.is_fd, bitrate_switch=m.bitrate_switch) for m in frames]
     sent = 0
-    t_wall0 = time.monotonic()
-    t_log0 = frames[0].timestamp if frames else 0.0
-    for msg in frames:
+    for msg in can.MessageSync(scaled, timestamps=speed is not None, gap=0.0):
         if stop.is_set():
             break
-        if speed:
-            delay = (msg.timestamp - t_log0) / speed - (time.monotonic() - t_wall0)
-            if delay > 0:
-                stop.wait(delay)
-        out = can.Message(arbitration_id=msg.arbitration_id, data=msg.data, dlc=msg.dlc,
-                          is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                          is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)
-        bus.send(out)
+        bus.send(msg)
         sent += 1
         if on_frame is not None:
             on_frame(sent)

@@ -84,6 +84,7 @@ def test_decode_and_plot_commands(tmp_path, db, capsys):
     assert main(["plot", str(path), "--out-dir", str(tmp_path / "plots")]) == 0
     assert (tmp_path / "plots" / "energies.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "plots" / "patterns.png").exists()
+    assert (tmp_path / "plots" / "transients.png").read_bytes()[:4] == b"\x89PNG"
 
 
 @pytest.mark.parametrize("name, content, needle", [
