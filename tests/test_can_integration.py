@@ -310,9 +310,15 @@ def test_heartbeat_loss_safe_state_and_recovery(bench):
     st = bench.wait_for(lambda: (s := bench.status()).state != "safe_state" and s, 15)
     assert not st.flags["HeartbeatLost"]
     assert bench.ping().result == "accepted"
-    # the optimisers restart from the table after the safe state (reason fault)
-    bench.wait_for(lambda: all((r := bench.latest(c)) and r.reinit_reason_open == "fault"
-                               for c in (1, 2, 3, 4)), 15)
+    # the optimisers restart from the table after the safe state (reason fault). Each
+    # cylinder must show it; not necessarily all in one cycle, since the supervisor may
+    # reinitialise one again (e.g. its coil temperature moved) before the last shows it.
+    seen = {c for c in (1, 2, 3, 4) if (r := bench.latest(c)) and r.reinit_reason_open == "fault"}
+    deadline = time.monotonic() + 15
+    while seen != {1, 2, 3, 4} and time.monotonic() < deadline:
+        for cycle in bench.next_cycles(1):
+            seen |= {r.cylinder for r in cycle.cylinders if r.reinit_reason_open == "fault"}
+    assert seen == {1, 2, 3, 4}
     assert bench.request_reinit().result == "accepted"
 
 
