@@ -178,3 +178,26 @@ def test_each_effect_changes_the_physics_it_models(name):
     assert EFFECT_SIGNATURES[name](base, tr)
     off = simulate_event(PARAMS, effects=(make_effect(name, 0.0),))
     assert np.array_equal(off.i_coil_A, base.i_coil_A)
+
+
+def test_switch_off_as_the_needle_leaves_the_seat_terminates():
+    """Regression (found by the fitting loop): released by the static force but pushed
+    back within the same step, the needle used to loop for ever at zero step length."""
+    import dataclasses
+
+    from ecu_emulator.plant import saturating_curve
+    p = default_injector().with_changes(**{
+        "coil.n_turns": 208.81658881968153, "coil.r20_ohm": 4.4868955311969465,
+        "magnetic.g_residual_m": 3.7966195637078656e-05, "magnetic.a_gap_m2": 4.5016314186796795e-05,
+        "mechanics.stroke_m": 0.00029287794823672187, "mechanics.mass_kg": 0.003675934932903323,
+        "mechanics.k_spring_N_per_m": 1368.7766534140756, "mechanics.f_preload_N": 6.641990849648387,
+        "mechanics.k_damping_Ns_per_m": 1.4604877663872966,
+        "mechanics.k_gas_N_per_bar": 0.6869241536061294, "mechanics.k_res_upper": 0.6258543020188608,
+        "mechanics.k_res_lower": 0.6359984604759248})
+    core = saturating_curve("core", mu_r_initial=1035.6233798281175, j_sat_T=1.4192546278938019,
+                            source="regression")
+    p = dataclasses.replace(p, magnetic=dataclasses.replace(p.magnetic, core=core))
+    tr = simulate_event(p, OperatingPoint(11.291, 6.211, 94.05),
+                        DrivePattern(t_inj_s=0.00096, t_record_after_off_s=1e-5),
+                        effects=(make_effect("lift_dependent_gas_force", 0.45666723183879016),))
+    assert np.all(np.isfinite(tr.lift_m)) and tr.t_s[-1] > 0.96e-3

@@ -363,6 +363,16 @@ def simulate_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
                         level = 0.0 if x1 < 0.0 else stroke
                         th = _hermite_crossing(x, v, x1, v1, remaining, level)
                         h_hit = th * remaining
+                        if h_hit <= 0.0 and x == level:
+                            # Released by the static force, yet pushed straight back within
+                            # the step (the flux decays): stay at the stop for this step, so
+                            # time advances; the release is checked again at the next step.
+                            mode = AT_POLE if level > 0.0 else AT_SEAT
+                            phi, x, v = _rk4(P, D, bh, b_max, drive, mode, play, phi, x, 0.0, remaining)
+                            play = _update_play(P, play, phi)
+                            x, v = level, 0.0
+                            remaining = 0.0
+                            continue
                         phi, x, v = _rk4(P, D, bh, b_max, drive, mode, play, phi, x, v, h_hit)
                         play = _update_play(P, play, phi)
                         remaining -= h_hit
