@@ -210,7 +210,9 @@ def cmd_identify(args: argparse.Namespace, console=None) -> int:
                                use_lift=not args.no_lift, max_iter=args.max_iter,
                                max_effects=args.max_effects,
                                progress=not args.no_progress and sys.stderr.isatty())
-        result = identify(args.files, args.validate, opts)
+        from .identify.evaluate import Watchdog
+        with Watchdog():
+            result = identify(args.files, args.validate, opts)
     except (MeasurementFormatError, EventError, ModelError, IdentifyError, ValueError) as exc:
         return _error(console, str(exc))
     except OSError as exc:

@@ -57,11 +57,14 @@ def main(argv: list[str] | None = None) -> int:
     if ns.events < 3:
         print("bench_identify: --events must be >= 3", file=sys.stderr)
         return 2
+    from bench_tool.identify.evaluate import Watchdog
     if ns.sweep:
-        return sweep(ns.events, ns.out)
+        with Watchdog():
+            return sweep(ns.events, ns.out)
     if ns.closed_loop:
-        return closed_loop(ns.closed_loop[0], float(ns.closed_loop[1]), ns.events, ns.out,
-                           quick=not ns.full_grid)
+        with Watchdog():
+            return closed_loop(ns.closed_loop[0], float(ns.closed_loop[1]), ns.events, ns.out,
+                               quick=not ns.full_grid)
 
     from bench_tool.identify.events import setup_event
     from bench_tool.identify.fit import Objective, Progress, fit

@@ -8,6 +8,10 @@ is one parallel call. The prediction is sampled at the measured times.
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
+import time
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -26,6 +30,45 @@ class Prediction:
     i_A: np.ndarray
     lift_m: np.ndarray
     trace: Trace
+
+
+class _Heartbeat:
+    """When the current batch simulation started (None between calls)."""
+
+    started: float | None = None
+    what: str = ""
+
+
+_HEARTBEAT = _Heartbeat()
+
+
+class Watchdog:
+    """Ends the process with one clear message if one batch simulation runs longer than
+    ``limit_s`` (the compiled plant cannot be interrupted; a known plant bug can make a
+    simulation loop forever, see the report of issue 6). For command-line use only."""
+
+    def __init__(self, limit_s: float = 120.0, exit_code: int = 1):
+        self.limit_s = limit_s
+        self.exit_code = exit_code
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+
+    def _watch(self) -> None:
+        while not self._stop.wait(1.0):
+            t0 = _HEARTBEAT.started
+            if t0 is not None and time.monotonic() - t0 > self.limit_s:
+                sys.stderr.write(f"error: a plant simulation did not return within "
+                                 f"{self.limit_s:.0f} s ({_HEARTBEAT.what}); this is a plant bug "
+                                 "(an endless impact loop at a stop), not bad input\n")
+                sys.stderr.flush()
+                os._exit(self.exit_code)
+
+    def __enter__(self) -> "Watchdog":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
 
 
 def sample_trace(trace: Trace, setup: EventSetup, column: np.ndarray) -> np.ndarray:
@@ -62,7 +105,12 @@ def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
             ops.append(s.op)
             pats.append(s.pattern)
         effects = built[members[0][0]][1]
-        traces = simulate_batch(plist, ops, pats, effects=effects, sample_rate_hz=key[2])
+        _HEARTBEAT.what = f"{len(plist)} events, effects {[e.name for e in effects] or 'none'}"
+        _HEARTBEAT.started = time.monotonic()
+        try:
+            traces = simulate_batch(plist, ops, pats, effects=effects, sample_rate_hz=key[2])
+        finally:
+            _HEARTBEAT.started = None
         for (k, e), tr in zip(members, traces):
             s = setups[e]
             out[k][e] = Prediction(sample_trace(tr, s, tr.i_coil_A),

@@ -457,8 +457,8 @@ def identify(files: Sequence[str | Path], validate: Sequence[str | Path] = (),
         spec = after.space.specs[name]
         if spec.log and se > math.log(1.5) / 1.96:
             poorly[name] = f"95 % interval wider than x/÷1.5 (se {100 * se:.0f} %)"
-        elif not spec.log and se * spec.scale > 0.5 * max(abs(after.fit.values[name]), spec.scale):
-            poorly[name] = "95 % interval wider than the value"
+        elif not spec.log and 1.96 * se * spec.scale > abs(after.fit.values[name]):
+            poorly[name] = "95 % interval includes 0"
     d = after.diagnosis
     unexplained = bool(d.structured)
     if unexplained:

@@ -112,6 +112,16 @@ def markdown(result: IdentifyResult, d: dict, images: dict[str, str]) -> str:
     lines.append("")
     lines.append(_table(["metric", "before", "after"], [list(r) for r in metrics_rows(d)]))
     lines.append("")
+    if d.get("before_train") and d.get("after_train"):
+        lines.append("On the fitted (training) data, for comparison:")
+        lines.append("")
+        lines.append(_table(["metric", "before", "after"], [list(r) for r in metrics_rows(
+            {"before": d["before_train"], "after": d["after_train"]})]))
+        lines.append("")
+    if val["mode"] == "time-split":
+        lines.append("Opening and closing times and bouncing energies need the whole record and "
+                     "are measured on all of it (with a time split they lie in the fitted part).")
+        lines.append("")
     lines.append("## Effects added")
     lines.append("")
     if d["effects"]:
@@ -147,8 +157,13 @@ def markdown(result: IdentifyResult, d: dict, images: dict[str, str]) -> str:
     lines.append("")
     lines.append("## Residual diagnosis")
     lines.append("")
-    lines.append(_diag_section("Before (paper's model)", d["diagnosis_before"]))
-    lines.append(_diag_section("After", d["diagnosis_after"]))
+    lines.append(_diag_section("Before (paper's model), held-out data", d["diagnosis_before"]))
+    lines.append(_diag_section("After, held-out data", d["diagnosis_after"]))
+    if d.get("diagnosis_before_train"):
+        lines.append(_diag_section("Before (paper's model), fitted data",
+                                   d["diagnosis_before_train"]))
+    if d.get("diagnosis_after_train"):
+        lines.append(_diag_section("After, fitted data", d["diagnosis_after_train"]))
     for key, title in (("traces", "Measured and modelled traces (held-out events)"),
                        ("before", "Residuals before"), ("after", "Residuals after"),
                        ("acf", "Residual autocorrelation")):
@@ -231,9 +246,10 @@ def plot_residuals(result: IdentifyResult, state: ModelState, path: Path, title:
             ax.set_ylabel("lift residual [µm]") if k == 0 else None
         axes[-1][k].set_xlabel("time [ms]")
     handles = [Patch(color=PHASE_COLOURS[p], label=PHASE_TITLES[p]) for p in PHASES]
-    fig.legend(handles=handles, loc="lower center", ncol=6, fontsize=7, frameon=False)
+    fig.legend(handles=handles, loc="lower center", ncol=6 if len(setups) > 1 else 3, fontsize=7,
+               frameon=False)
     fig.suptitle(title + " (model − measurement, held-out events)", fontsize=10)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.tight_layout(rect=(0, 0.06 if len(setups) > 1 else 0.1, 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
