@@ -185,12 +185,36 @@ def test_frozen_controller_fires_the_table_and_does_not_learn():
 def test_converged_pattern_is_learnt_into_the_table():
     c = controller()
     y_star = np.array([1430.0, 280.0])
+    fired = []
     for _ in range(120):
         p = c.next_pattern()
         z = (np.array([p.t_p_o_us, p.t_b_o_us]) - y_star) / [10.0, 25.0]
-        c.tell_energies(1e-5 + 1e-4 * float(z @ z), 1e-4)
+        w = 1e-5 + 1e-4 * float(z @ z)
+        fired.append((w, p.t_p_o_us, p.t_b_o_us))
+        c.tell_energies(w, 1e-4)
         if c.optimiser("opening").n_converged:
             break
     assert c.optimiser("opening").n_converged >= 1 and c.n_learned >= 1
     learnt = c.table.base_pattern(OP, "opening")
     assert abs(learnt[0] / US - 1430.0) < abs(1450.0 - 1430.0)
+    # the base moved under the optimiser's offsets; the held pattern is still
+    # the best one fired, not base_new + old offset
+    held = c.next_pattern()
+    _, tp_best, tb_best = min(fired)
+    assert (held.t_p_o_us, held.t_b_o_us) == pytest.approx((tp_best, tb_best), abs=1e-6)
+
+
+def test_expected_onset_follows_a_new_operating_point_from_its_first_event():
+    """After a reinitialisation (an operating-point change) the expected onset
+    is the first clean event's onset at once: the offsets learnt at the old
+    point neither linger in the median nor count twice with the onset table."""
+    c = controller()
+    for _ in range(5):                                   # old point: lift-off 15 us late
+        c._update_onset("opening", 1.215e-3, None)
+    assert c.onset_s("opening") == pytest.approx(1.215e-3, abs=1e-9)
+    c.reinit(ReinitReason.SUPPLY_VOLTAGE)
+    assert c.onset_s("opening") == pytest.approx(1.215e-3, abs=1e-9)   # the best guess
+    c._update_onset("opening", 1.195e-3, None)          # first event at the new point
+    assert c.onset_s("opening") == pytest.approx(1.195e-3, abs=1e-9)
+    c._update_onset("opening", 1.196e-3, None)
+    assert 1.195e-3 <= c.onset_s("opening") <= 1.196e-3

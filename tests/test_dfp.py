@@ -421,3 +421,25 @@ def test_property_single_spike_during_search_costs_little(at, factor):
         opt.tell(quad(y) * (factor if k == at else 1.0))
     assert max(rec) <= 2.5 * cfg.max_step
     assert np.linalg.norm(units(opt.best_y - Y_STAR)) < 0.1
+
+
+@pytest.mark.parametrize("cycles", [3, 7, 60])      # in the gradient, the line search, the hold
+def test_translate_keeps_the_absolute_patterns(cycles):
+    """When the caller's origin moves by delta (the table under the offsets
+    learnt a new base value), translate(-) keeps every absolute pattern: the
+    run continues exactly as an untranslated twin, shifted by delta."""
+    delta = np.array([12 * US, -30 * US])
+    a = DFPOptimiser(Y0, BOX)
+    b = DFPOptimiser(Y0, BOX)
+    for _ in range(cycles):
+        a.tell(quad(a.ask()))
+        b.tell(quad(b.ask()))
+    shifted = PatternBounds(tuple(np.asarray(BOX.lo) - delta), tuple(np.asarray(BOX.hi) - delta))
+    b.translate(delta, shifted)
+    assert b.state is a.state
+    for _ in range(30):
+        ya, yb = a.ask(), b.ask()
+        assert yb + delta == pytest.approx(ya, abs=1e-12)
+        a.tell(quad(ya))
+        b.tell(quad(yb + delta))
+    assert b.best_y + delta == pytest.approx(a.best_y, abs=1e-12)

@@ -568,15 +568,23 @@ class CylinderController:
         if brake_s is not None and brake_s < value + self.config.onset_clearance_s:
             return
         hist = self._onset_hist[stop]
-        hist.append(value - self.table.nominal_onset_s(self._op, stop))
-        self._onset_offset[stop] = float(np.median(hist))
         # This cylinder's onsets are learnt into its own onset table too
         # (they depend on the operating point: a cylinder's offset from the
         # nominal onset is not the same at 10 V and 13.5 V), so a return to
         # an operating point expects the onset seen there.
         if self.config.onset_learning > 0:
+            before = self.table.nominal_onset_s(self._op, stop)
             self.table.onsets.learn(self._op, _table_stop(stop), (value, 0.0),
                                     self.config.onset_learning)
+            # The offsets are relative to the table: where it moved, they
+            # move back by as much, or the expected onset would count the
+            # learnt part twice (overshooting by the learning weight).
+            moved = self.table.nominal_onset_s(self._op, stop) - before
+            shifted = [v - moved for v in hist]
+            hist.clear()
+            hist.extend(shifted)
+        hist.append(value - self.table.nominal_onset_s(self._op, stop))
+        self._onset_offset[stop] = float(np.median(hist))
 
     def _after_tell(self, st: _StopState, w: float) -> None:
         """Cliff fence, learning on each new convergence; the DFP's own
@@ -593,10 +601,21 @@ class CylinderController:
         if snap_conv > st.n_converged_seen:
             st.n_converged_seen = snap_conv
             if self.config.learn and math.isfinite(opt.best_W):
-                y_abs = self.base_pattern(st.name) + opt.best_y
+                base_old = self.base_pattern(st.name)
+                y_abs = base_old + opt.best_y
                 self.table.learn(self._op, st.name, y_abs, self.onset_s(st.name),
                                  self.config.learn_fraction)
                 self.n_learned += 1
+                # The base under the optimiser's offsets moved: re-express
+                # them (and the trust box) so that the held pattern stays
+                # where it converged. Left as they were, the next cycle would
+                # fire base_new + best offset, past the optimum by the learnt
+                # step (up to ~60 us: a cliff hit at full speed).
+                delta = self.base_pattern(st.name) - base_old
+                st.box_lo, st.box_hi = st.box_lo - delta, st.box_hi - delta
+                if st.last_y is not None:
+                    st.last_y = st.last_y - delta
+                opt.translate(delta, self._box(st.name, st))
 
     def _cliff_guard(self, st: _StopState, w_cliff: float) -> bool:
         """A cliff hit AT the best point itself (the held pattern) means the
@@ -669,6 +688,13 @@ class CylinderController:
             st.opt.set_bounds(self._box(name, st))
             st.opt.reset(np.zeros(2), mode=self._search_mode())
             st.width_hold_s = None
+            # The onsets seen at the old operating point say little about
+            # this cylinder's offset at the new one (at 10 V it differs from
+            # 13.5 V by ~15 us): keep the last offset as the guess, but let
+            # the first clean event here replace it. Left in the median, the
+            # old values would move the base by that much over the next
+            # three cycles, in the middle of the first gradient's probes.
+            self._onset_hist[name].clear()
             st.reason = ReinitReason(reason)
             st.n_converged_seen = st.opt.n_converged
             st.n_reinit_seen = st.opt.n_reinit

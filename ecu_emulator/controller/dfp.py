@@ -784,6 +784,24 @@ class DFPOptimiser:
                 not np.array_equal(self._clip(self._z), self._z):
             self._restart_at(self._best_z, f=f, fresh_step=self._cfg.initial_step)
 
+    def translate(self, delta_s: Sequence[float], bounds: _Bounds) -> None:
+        """The origin of the caller's coordinates moved by ``delta_s`` [s]
+        (e.g. the table under the optimiser's offsets learnt a new base
+        value): every point the optimiser knows moves by ``-delta_s``, so
+        the patterns it asks stay the same in absolute terms, and the new
+        ``bounds`` (in the new coordinates) are installed. Nothing else
+        changes: state, metric, gradient and measurements stay valid."""
+        dz = np.asarray(delta_s, float).reshape(2) / self._scale
+        self._best_z = self._best_z - dz
+        self._z = self._z - dz
+        self._x_k = self._x_k - dz
+        self._req.z = self._req.z - dz
+        if self._prev is not None:
+            self._prev = (self._prev[0] - dz, self._prev[1])
+        if self._ls_best is not None:
+            self._ls_best = (self._ls_best[0] - dz, self._ls_best[1])
+        self.set_bounds(bounds)
+
     def snapshot(self) -> DFPSnapshot:
         """Read-only :class:`DFPSnapshot` of the current state."""
         C = np.zeros((2, 2))
