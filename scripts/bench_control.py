@@ -24,7 +24,8 @@ For each scenario and each of the eight channels (cylinder x stop):
   reduction reached); the literal ``W <= 1.1 W_best`` is reported beside it.
   ``W_best`` comes from a dense offline search on that cylinder's own plant
   at the scenario's operating point (simulate_batch over a 20 us grid, a
-  5 us grid and a 1 us local refine, ``calibrate_lut.search``). Measurement
+  5 us grid and a 1 us local refine, ``controller.calibration.search``), of
+  the energy expected over the ECU's rail-pressure ripple (0.5 % RMS). Measurement
   1 is the first event at the new operating point (it still runs with the
   old pattern: the supervisor sees the change only in it). For the ramp,
   the count runs from each supervisor reinitialisation, and the median is
@@ -51,12 +52,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from calibrate_lut import SearchSpace, search  # noqa: E402  (script next to this one)
-
-from ecu_emulator.ecu import Ecu, EcuConfig, ThermalModel  # noqa: E402
-from ecu_emulator.ecu_types import ControlMode, CycleReport, OperatingPointCommand  # noqa: E402
-from ecu_emulator.plant import OperatingPoint  # noqa: E402
+from ecu_emulator.controller.calibration import SearchSpace, ripple_quadrature, search
+from ecu_emulator.ecu import Ecu, EcuConfig, ThermalModel
+from ecu_emulator.ecu_types import ControlMode, CycleReport, OperatingPointCommand
+from ecu_emulator.plant import OperatingPoint
 
 STOPS = ("opening", "closing")
 DEFAULT_OP = OperatingPoint()
@@ -112,14 +111,22 @@ class Best:
 
 
 def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace) -> dict[int, list[Best]]:
-    """Per cylinder (1-based): Best at each of the phase's temperatures."""
+    """Per cylinder (1-based): Best at each of the phase's temperatures.
+
+    The energies are expectations over the ECU's rail-pressure ripple (a
+    three-point rule, ``ripple_quadrature``): the cylinder fires at a
+    pressure that varies by ``gas_ripple_rel`` from cycle to cycle, so the
+    best it can achieve is the minimum of the expected energy. (The
+    ripple-free minimum sits on the knife edge of a cliff that a 0.5 %
+    ripple moves by about 5 us; no fixed pattern achieves it on average.)"""
+    ripple = ripple_quadrature(ecu.config.gas_ripple_rel)
     out: dict[int, list[Best]] = {}
     for c in range(1, ecu.n_cylinders + 1):
         refs = []
         for temp in phase.best_temps_C:
             op = OperatingPoint(phase.u_V, phase.p_bar, temp)
             ro, rc = search([ecu.plants[c - 1]], op, ecu.drive_pattern(_no_brake()), space,
-                            relative=False, robust=False)
+                            relative=False, robust=False, ripple=ripple)
             refs.append(Best({"opening": ro.w, "closing": rc.w},
                              {"opening": ro.w_no_brake, "closing": rc.w_no_brake},
                              {"opening": (ro.t_p_s * 1e6, ro.t_b_s * 1e6),

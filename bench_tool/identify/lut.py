@@ -2,67 +2,37 @@
 
 :func:`write_lut` calibrates the base-value table (paper section 4.3,
 Eqs. 17-18) on the corrected model -- the fitted parameters *and* the added
-effects -- with the project's calibration (``scripts/calibrate_lut.py``,
-``calibrate``), and writes it where ``EcuConfig.lut_path`` can load it.
+effects -- with the project's calibration
+(:func:`ecu_emulator.controller.calibration.calibrate`), and writes it where
+``EcuConfig.lut_path`` can load it.
 
 :func:`closed_loop_check` runs the emulated ECU (``ecu_emulator.ecu.Ecu``)
 on a given truth plant with two tables (e.g. from the corrected and from the
 uncorrected model) and reports, per operating point, the true bouncing
 energy (Eq. 15) of the first cycle after the (power-up) reinitialisation and
 the cycles until the energy is within 10 % of the achievable reduction.
-
-The calibration lives in a script, not a package module; it is loaded from
-the repository by path. It does not (yet) take plant effects: until
-``calibrate(..., effects=...)`` exists, the effects are passed by running
-that private copy of the module with its ``simulate_batch`` bound to the
-effects (the copy is not the one anybody else imports).
 """
 
 from __future__ import annotations
 
-import functools
-import importlib.util
-import inspect
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from ecu_emulator.controller.calibration import DEFAULT_GRID, SearchSpace, calibrate
+from ecu_emulator.controller.lookup_table import LUTGrid
 from ecu_emulator.plant import Effect, InjectorParameters, OperatingPoint
-
-CALIBRATE_SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "calibrate_lut.py"
-
-
-def _load_calibration(effects: Sequence[Effect]):
-    """A private copy of scripts/calibrate_lut.py with the effects applied to its simulations."""
-    if not CALIBRATE_SCRIPT.is_file():
-        raise ImportError(f"{CALIBRATE_SCRIPT} not found (the table calibration)")
-    spec = importlib.util.spec_from_file_location("_identify_calibrate_lut", CALIBRATE_SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    # dataclasses look their module up in sys.modules while the class is built
-    sys.modules[spec.name] = mod
-    try:
-        spec.loader.exec_module(mod)
-    finally:
-        sys.modules.pop(spec.name, None)
-    if effects and "effects" not in inspect.signature(mod.calibrate).parameters:
-        mod.simulate_batch = functools.partial(mod.simulate_batch, effects=tuple(effects))
-    return mod
 
 
 def calibrate_table(params: InjectorParameters, effects: Sequence[Effect], quick: bool = False):
     """The base-value table (``BaseTable``) of a plant model (params + effects)."""
-    mod = _load_calibration(effects)
-    grid, space = mod.DEFAULT_GRID, mod.SearchSpace()
+    grid, space = DEFAULT_GRID, SearchSpace()
     if quick:
-        from ecu_emulator.controller.lookup_table import LUTGrid
         grid = LUTGrid((10.0, 16.0), (6.0, 11.0), (0.0, 120.0))
-        space = mod.SearchSpace(coarse_s=40e-6, fine_s=10e-6)
-    kwargs = {"effects": tuple(effects)} if "effects" in inspect.signature(mod.calibrate).parameters else {}
-    return mod.calibrate(grid, params=params, space=space, verbose=False, **kwargs)
+        space = SearchSpace(coarse_s=40e-6, fine_s=10e-6)
+    return calibrate(grid, params=params, space=space, verbose=False, effects=tuple(effects))
 
 
 def write_lut(result, out: str | Path, quick: bool = False) -> dict:
