@@ -85,7 +85,8 @@ def find_dbc(path: str | os.PathLike | None = None) -> Path:
     """Locate the CAN contract.
 
     Order: ``path``; ``$CNG_INJECTOR_DBC``; ``bench_tool/data/cng_injector.dbc``
-    (package data, if the DBC is ever packaged there); ``<repo>/dbc/cng_injector.dbc``.
+    (package data: a symlink to ``dbc/`` in the repository, the file itself in a
+    wheel); ``<repo>/dbc/cng_injector.dbc``.
     """
     if path is not None:
         candidates = [Path(path)]

@@ -131,7 +131,8 @@ def find_dbc(path: str | os.PathLike | None = None) -> Path:
     """Locate the CAN contract.
 
     Order: ``path``; ``$CNG_INJECTOR_DBC``; ``ecu_emulator/data/cng_injector.dbc``
-    (package data, if the DBC is ever packaged there); ``<repo>/dbc/cng_injector.dbc``.
+    (package data: a symlink to ``dbc/`` in the repository, the file itself in a
+    wheel); ``<repo>/dbc/cng_injector.dbc``.
     Raises ``FileNotFoundError`` naming what was tried.
     """
     candidates: list[Path] = []

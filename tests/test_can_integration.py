@@ -6,7 +6,9 @@ Two transports:
   ``virtual`` interface (a unique channel per test);
 - across processes: ``python -m ecu_emulator.cli --interface virtual --serve-remote
   127.0.0.1:0 --fast`` in a child process, the client on python-can-remote's
-  ``remote`` interface over 127.0.0.1.
+  ``remote`` interface over 127.0.0.1; and the same process on python-can's own
+  ``udp_multicast`` interface with ``hop_limit=0`` (host-local; a group port per
+  emulator so parallel test workers do not hear each other).
 
 Nothing of python-can is mocked. The emulator runs as fast as possible, so the
 tests follow engine cycles (``cycle_reports``), never the wall clock.
@@ -88,23 +90,53 @@ class InProcessEmulator:
 
 
 class SubprocessEmulator:
-    """``python -m ecu_emulator.cli`` serving its virtual bus on 127.0.0.1 (free port)."""
+    """``python -m ecu_emulator.cli`` in a child process: serving its virtual bus on
+    127.0.0.1 (free port) for python-can-remote, or on host-local UDP multicast."""
 
-    def __init__(self, *extra: str):
+    GROUP = "239.74.163.2"
+
+    def __init__(self, *extra: str, transport: str = "remote"):
+        self.transport = transport
+        if transport == "remote":
+            bus_args = ["--interface", "virtual", "--channel", f"sub-{uuid.uuid4().hex[:8]}",
+                        "--serve-remote", "127.0.0.1:0"]
+        elif transport == "udp_multicast":
+            self.port = 40000 + uuid.uuid4().int % 20000
+            bus_args = ["--interface", "udp_multicast", "--channel", self.GROUP,
+                        "--bus-kwargs", "hop_limit=0", f"port={self.port}", "fd=False"]
+        else:
+            raise ValueError(transport)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "ecu_emulator.cli", "--interface", "virtual", "--channel",
-             f"sub-{uuid.uuid4().hex[:8]}", "--serve-remote", "127.0.0.1:0", "--fast",
+            [sys.executable, "-m", "ecu_emulator.cli", *bus_args, "--fast",
              "--log-level", "warning", *extra],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        line = self.proc.stdout.readline()     # "ecu-emulator: serving ws://127.0.0.1:PORT/"
-        m = re.search(r"(ws://127\.0\.0\.1:\d+/)", line)
-        if not m:
-            self.proc.kill()
-            raise RuntimeError(f"emulator did not start: {line!r} {self.proc.stderr.read()}")
-        self.url = m.group(1)
+        if transport == "remote":
+            line = self.proc.stdout.readline()  # "ecu-emulator: serving ws://127.0.0.1:PORT/"
+            m = re.search(r"(ws://127\.0\.0\.1:\d+/)", line)
+            if not m:
+                self.proc.kill()
+                raise RuntimeError(f"emulator did not start: {line!r} {self.proc.stderr.read()}")
+            self.url = m.group(1)
 
     def bus(self) -> can.BusABC:
-        return can.Bus(interface="remote", channel=self.url)
+        if self.transport == "remote":
+            return can.Bus(interface="remote", channel=self.url)
+        return can.Bus(interface="udp_multicast", channel=self.GROUP, port=self.port,
+                       hop_limit=0, fd=False)
+
+    def wait_ready(self, client: BenchClient, timeout_s: float = 60.0) -> None:
+        """Until the process answers (start-up and the plant's JIT take some
+        seconds; the multicast transport has no connection to wait for)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            assert self.proc.poll() is None, self.proc.stderr.read()
+            try:
+                client.ping()
+                return
+            except CommandRejected:     # it answered
+                return
+            except NoEcuResponse:
+                assert time.monotonic() < deadline, "emulator did not answer"
 
     def close(self) -> int:
         if self.proc.poll() is None:
@@ -130,18 +162,30 @@ def remote_emulator():
     assert rc == 0, emu.stderr
 
 
-@pytest.fixture(params=["virtual", "remote"])
+@pytest.fixture(scope="module")
+def udp_emulator():
+    """One emulator process on host-local UDP multicast for the module's tests."""
+    emu = SubprocessEmulator(transport="udp_multicast")
+    yield emu
+    rc = emu.close()
+    assert rc == 0, emu.stderr
+
+
+@pytest.fixture(params=["virtual", "remote", "udp_multicast"])
 def bench(request):
     """A connected BenchClient on a running emulator at the default operating point:
-    a fresh in-process emulator, or the shared emulator process (reset to defaults)."""
+    a fresh in-process emulator, or a shared emulator process (reset to defaults)."""
     if request.param == "virtual":
         emu = InProcessEmulator()
     else:
-        emu = request.getfixturevalue("remote_emulator")
+        emu = request.getfixturevalue(
+            "remote_emulator" if request.param == "remote" else "udp_emulator")
     bus = emu.bus()
     client = BenchClient(bus)
+    if request.param == "udp_multicast":
+        emu.wait_ready(client)
     client.set_operating_point(**OP)
-    if request.param == "remote":   # undo what an earlier test may have left
+    if request.param != "virtual":   # undo what an earlier test may have left
         client.wait_for(lambda: client.status().state != "safe_state", 15)
         client.clear_manual_pattern()
         client.set_mode("closed_loop_2d")

@@ -246,7 +246,7 @@ def accounted(node) -> bool:
 # ---------------------------------------------------------------------------- contract
 
 def test_find_dbc_default_env_and_explicit(tmp_path, monkeypatch):
-    assert find_dbc() == DBC_PATH
+    assert find_dbc().samefile(DBC_PATH)          # the package data is the same file
     copy = tmp_path / "x.dbc"
     copy.write_text(DBC_PATH.read_text())
     monkeypatch.setenv("CNG_INJECTOR_DBC", str(copy))

@@ -9,9 +9,11 @@ import importlib.util
 import itertools
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import cantools
@@ -448,3 +450,36 @@ def test_bus_load_cli(tmp_path):
     bad = subprocess.run([sys.executable, str(BUS_LOAD_PATH), "--dbc", str(tmp_path / "missing.dbc")],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "not found" in bad.stderr and "Traceback" not in bad.stderr
+
+
+
+def test_wheel_ships_the_dbc_and_both_packages_find_it_there(tmp_path, monkeypatch):
+    """A non-editable install (a wheel, as on a bench PC or a CI runner) has no
+    ``dbc/`` folder beside the packages: both must carry the contract as
+    package data, byte for byte the repository's file, and find it there."""
+    from setuptools import build_meta
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(REPO / name, src / name)
+    for pkg in ("ecu_emulator", "bench_tool", "dbc"):
+        shutil.copytree(REPO / pkg, src / pkg, symlinks=True,
+                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    (tmp_path / "wheel").mkdir()
+    monkeypatch.chdir(src)                      # the build backend works in the cwd
+    wheel_name = build_meta.build_wheel(str(tmp_path / "wheel"))
+    site = tmp_path / "site"
+    with zipfile.ZipFile(tmp_path / "wheel" / wheel_name) as whl:
+        whl.extractall(site)
+    for pkg in ("ecu_emulator", "bench_tool"):
+        packaged = site / pkg / "data" / "cng_injector.dbc"
+        assert packaged.read_bytes() == DBC_PATH.read_bytes(), pkg
+    env = {k: v for k, v in os.environ.items() if k != "CNG_INJECTOR_DBC"}
+    env["PYTHONPATH"] = str(site)
+    code = ("import bench_tool.client as b, ecu_emulator.can_node as e; "
+            "print(b.find_dbc()); print(e.find_dbc())")
+    found = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, check=True).stdout.split()
+    assert found == [str(site / "bench_tool" / "data" / "cng_injector.dbc"),
+                     str(site / "ecu_emulator" / "data" / "cng_injector.dbc")]
