@@ -254,6 +254,16 @@ def _print_summary(d: dict, console) -> None:
     for row in metrics_rows(d):
         table.add_row(*row)
     console.print(table)
+    w = d.get("where_it_showed")
+    if w:
+        from .identify.diagnose import PHASE_TITLES
+        line = (f"where the paper's model missed most ({PHASE_TITLES[w['phase']]}): current RMS "
+                f"{w['current_rms_before_A'] * 1e3:.3g} -> {w['current_rms_after_A'] * 1e3:.3g} mA"
+                f" (noise {w['noise_current_A'] * 1e3:.2g} mA)")
+        if w.get("lift_rms_before_m") is not None:
+            line += (f", lift RMS {w['lift_rms_before_m'] * 1e6:.3g} -> "
+                     f"{w['lift_rms_after_m'] * 1e6:.3g} um (noise {w['noise_lift_m'] * 1e6:.2g} um)")
+        console.print(line)
     if d["effects"]:
         for e in d["effects"]:
             console.print(f"added [bold]{e['name']}[/bold]: {e['strength']:.4g} {e['unit']} "

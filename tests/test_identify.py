@@ -84,9 +84,25 @@ def test_names_the_undeclared_effect_and_cuts_the_held_out_error(tmp_path, effec
         assert abs(r.after.fit.values[key] - strength) < 0.25 * strength
         assert not r.unexplained
     else:
-        # too weak to matter after the paper's model has re-fitted: whatever was
-        # added must be right or nothing
-        assert all(e == effect for e in r.added_effects), r.added_effects
+        # Over the whole record the paper's model, its constants refitted, hides
+        # the effect in the noise (impact_law: a restitution that falls with the
+        # impact speed, refitted as one constant, leaves ~1.2x the noise over the
+        # record, all of it in the bounces). Judge it where it shows: the phase
+        # where the paper's model misses most, the same samples before and after.
+        w = r.where_it_showed
+        ch = "lift" if effect in NEEDLE_EFFECTS else "current"
+        noise = w.noise_lift_m if ch == "lift" else w.noise_current_A
+        excess_before, excess_after = w.excess(ch, "before"), w.excess(ch, "after")
+        if excess_before >= 2.0 * noise:
+            assert r.added_effects == [effect], (r.added_effects, w)
+            assert excess_after <= excess_before / 3.0, w          # error above the noise cut 3x
+            assert abs(r.after.fit.values[f"effect.{effect}"] - strength) < 0.25 * strength
+        else:
+            # too weak to matter even there: whatever was added must be right or nothing
+            assert all(e == effect for e in r.added_effects), r.added_effects
+        if effect == "impact_law":
+            assert w.phase == "impact_bounce" and excess_before >= 2.0 * noise, \
+                "the test should exercise the case where it shows in its phase"
     if effect != "impact_law":
         assert before >= 3.5 * floor, "the test should exercise the visible case"
 

@@ -208,6 +208,68 @@ def diagnose(setups: Sequence[EventSetup], residual: Residual, weights: Weights,
     return diag
 
 
+@dataclass
+class PhaseComparison:
+    """Held-out error in one phase of the event, before and after, on the SAME
+    samples (the phase as the ``before`` model places it). An effect that acts
+    in one phase only (e.g. a speed-dependent restitution on the bounces) is
+    judged here: over the whole record its signature is diluted by the samples
+    where it cannot act. Errors are RMS in A / m; ``noise_*`` the noise level."""
+
+    phase: str
+    n_current: int
+    n_lift: int
+    current_rms_before_A: float
+    current_rms_after_A: float
+    lift_rms_before_m: float | None
+    lift_rms_after_m: float | None
+    noise_current_A: float
+    noise_lift_m: float
+
+    def excess(self, channel: str, which: str) -> float | None:
+        """RMS error above the noise, sqrt(max(rms^2 - noise^2, 0)), of
+        ``channel`` ("current"/"lift") for ``which`` ("before"/"after")."""
+        unit, noise = (("A", self.noise_current_A) if channel == "current"
+                       else ("m", self.noise_lift_m))
+        v = getattr(self, f"{channel}_rms_{which}_{unit}")
+        if v is None or not math.isfinite(v):
+            return None
+        return math.sqrt(max(v * v - noise * noise, 0.0))
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        for ch in ("current", "lift"):
+            for w in ("before", "after"):
+                d[f"{ch}_excess_{w}"] = self.excess(ch, w)
+        return d
+
+
+def compare_in_phase(setups: Sequence[EventSetup], before: Sequence[Prediction],
+                     after: Sequence[Prediction], phase: str, weights: Weights,
+                     masks: Sequence[np.ndarray] | None = None) -> PhaseComparison:
+    """Errors of two models' predictions in ``phase`` (labelled from ``before``)."""
+    masks = list(masks) if masks is not None else [np.ones(s.t_s.size, bool) for s in setups]
+    k = PHASES.index(phase)
+    eb_c, ea_c, eb_x, ea_x = [], [], [], []
+    for s, pb, pa, m in zip(setups, before, after, masks):
+        sel = m & (phase_labels(s, pb) == k)
+        eb_c.append(pb.i_A[sel] - s.i_A[sel])
+        ea_c.append(pa.i_A[sel] - s.i_A[sel])
+        if s.has_lift:
+            sx = sel & s.lift_mask
+            eb_x.append(pb.lift_m[sx] - s.lift_m[sx])
+            ea_x.append(pa.lift_m[sx] - s.lift_m[sx])
+    cat = (lambda parts: np.concatenate(parts) if parts else np.zeros(0))
+    cb, ca, xb, xa = cat(eb_c), cat(ea_c), cat(eb_x), cat(ea_x)
+    return PhaseComparison(
+        phase=phase, n_current=int(cb.size), n_lift=int(xb.size),
+        current_rms_before_A=rms(cb) if cb.size else math.nan,
+        current_rms_after_A=rms(ca) if ca.size else math.nan,
+        lift_rms_before_m=rms(xb) if xb.size else None,
+        lift_rms_after_m=rms(xa) if xa.size else None,
+        noise_current_A=weights.sigma_i_A, noise_lift_m=weights.sigma_x_m)
+
+
 def summarise(d: Diagnosis) -> list[str]:
     """A few sentences an engineer reads first."""
     out = []

@@ -31,7 +31,7 @@ from .assess import Assessment, _clean, assess
 from .candidates import (CandidateOptions, CandidateResult, accept, compare, rejudge,
                          scan_strength,
                          test_candidate)
-from .diagnose import Diagnosis, diagnose, score_tests
+from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, score_tests
 from .events import EventSetup, setup_event
 from .fit import FitResult, Objective, Progress, Weights, fit, identifiable, jacobian
 from .measurement import Measurement, read_measurement
@@ -96,6 +96,9 @@ class IdentifyResult:
     notes: list[str]
     wall_s: float
     stop_reason: str
+    #: held-out error where the paper's model missed most (its residual's
+    #: densest phase), before and after on the same samples
+    where_it_showed: PhaseComparison | None = None
 
     def parameter_table(self, state: ModelState) -> dict[str, dict]:
         sp, f = state.space, state.fit
@@ -146,6 +149,8 @@ class IdentifyResult:
             "diagnosis_after_train": (after.train_diagnosis.to_dict()
                                       if after.train_diagnosis else None),
             "fit": {"before": _fit_summary(self.before.fit), "after": _fit_summary(after.fit)},
+            "where_it_showed": (self.where_it_showed.to_dict()
+                                if self.where_it_showed is not None else None),
             "notes": self.notes,
             "wall_s": self.wall_s,
         }
@@ -475,13 +480,18 @@ def identify(files: Sequence[str | Path], validate: Sequence[str | Path] = (),
                 se = after.fit.se_rel.get(name, 0.0)
                 if se > 0.1:
                     poorly[name] = f"current only: standard error {100 * se:.0f} %"
+    where = None
+    if before.diagnosis.dominant_phase:
+        where = compare_in_phase(val_setups, before.val_residual.predictions,
+                                 after.val_residual.predictions, before.diagnosis.dominant_phase,
+                                 weights, val_masks)
     return IdentifyResult(
         files=[str(f) for f in files], validation=validation, weights=weights,
         setups_train=train_setups, setups_val=val_setups, masks_train=train_masks,
         masks_val=val_masks, before=before, after=after, added_effects=added,
         candidates=candidates, not_identified=not_identified, poorly_identified=poorly,
         unexplained=unexplained, unexplained_reason=reason, notes=notes,
-        wall_s=time.perf_counter() - t_start, stop_reason=stop_reason)
+        wall_s=time.perf_counter() - t_start, stop_reason=stop_reason, where_it_showed=where)
 
 
 def _test_all(names: Sequence[str], round_no: int, current: ModelState, train: Objective,

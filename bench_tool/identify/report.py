@@ -112,6 +112,22 @@ def markdown(result: IdentifyResult, d: dict, images: dict[str, str]) -> str:
     lines.append("")
     lines.append(_table(["metric", "before", "after"], [list(r) for r in metrics_rows(d)]))
     lines.append("")
+    w = d.get("where_it_showed")
+    if w:
+        lines.append(f"Where the paper's model missed most (its held-out residual is densest in "
+                     f"the {PHASE_TITLES[w['phase']]} phase), on the same samples:")
+        lines.append("")
+        rows = [["current RMS", _fmt(w["current_rms_before_A"], 3, 1e3, "mA"),
+                 _fmt(w["current_rms_after_A"], 3, 1e3, "mA"),
+                 _fmt(w["noise_current_A"], 3, 1e3, "mA")]]
+        if w.get("lift_rms_before_m") is not None:
+            rows.append(["lift RMS", _fmt(w["lift_rms_before_m"], 3, 1e6, "µm"),
+                         _fmt(w["lift_rms_after_m"], 3, 1e6, "µm"),
+                         _fmt(w["noise_lift_m"], 3, 1e6, "µm")])
+            rows.append(["lift RMS above the noise", _fmt(w["lift_excess_before"], 3, 1e6, "µm"),
+                         _fmt(w["lift_excess_after"], 3, 1e6, "µm"), ""])
+        lines.append(_table(["metric", "before", "after", "noise level"], rows))
+        lines.append("")
     if d.get("before_train") and d.get("after_train"):
         lines.append("On the fitted (training) data, for comparison:")
         lines.append("")
