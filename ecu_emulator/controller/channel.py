@@ -284,11 +284,14 @@ class ChannelConfig:
       point than half of this (2 us, 5 us).
     - ``learn``: write converged patterns back into the table;
       ``learn_fraction``: the table at that operating point becomes the
-      calibrated value plus this fraction (0.5) of the way to the converged
+      calibrated value plus this fraction (0.8) of the way to the converged
       pattern. Not all the way: the converged pattern sits next to the
       cliff (the plain minimum), and a start there falls over it when the
-      operating point has moved a little; halfway keeps the start in the
-      basin and still halves the distance the optimiser must travel.
+      operating point has moved a little (scripts/bench_control.py, seed 0:
+      with 1.0 one cylinder's first event on the revisit hit the cliff,
+      W = 0.02, and the opening's reduction fell from ~160x to 13x; 0.8
+      keeps every start in the basin on seeds 0-2 and, against 0.5, cuts
+      the revisit's median cycles to 2 W_best from 5.5 to 2).
     - ``onset_learning``: weight per clean event with which the observed
       onset is learnt into this cylinder's onset table (0.2: the table
       follows within ~5 events; the onset jitters by ~1 us).
@@ -307,7 +310,7 @@ class ChannelConfig:
     cliff_floor: float = 1e-4
     fence_min_gap_s: tuple[float, float] = (2e-6, 5e-6)
     learn: bool = True
-    learn_fraction: float = 0.5
+    learn_fraction: float = 0.8
     onset_clearance_s: float = 20e-6
     onset_learning: float = 0.2
 
