@@ -290,7 +290,7 @@ class ChannelConfig:
       operating point has moved a little (scripts/bench_control.py, seed 0:
       with 1.0 one cylinder's first event on the revisit hit the cliff,
       W = 0.02, and the opening's reduction fell from ~160x to 13x; 0.8
-      keeps every start in the basin on seeds 0-2 and, against 0.5, cuts
+      keeps every start in the basin on seeds 0-4 and, against 0.5, cuts
       the revisit's median cycles to 2 W_best from 5.5 to 2).
     - ``onset_learning``: weight per clean event with which the observed
       onset is learnt into this cylinder's onset table (0.2: the table
