@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="table file (.json or .npz), default %(default)s")
     ap.add_argument("--grid", type=int, nargs=3, metavar=("NU", "NP", "NT"), default=None,
                     help="nodes per axis over 10-16 V, 6-11 bar, -20..160 degC (default 5 5 7)")
+    ap.add_argument("--robust", action="store_true",
+                    help="the robust minimum at each node (worst W within +-20/10 us) instead "
+                         "of the plain minimum of the preload-ensemble mean")
     ap.add_argument("--quick", action="store_true",
                     help="2 x 2 x 2 nodes and a coarser search (a smoke test, not for shipping)")
     ns = ap.parse_args(argv)
@@ -51,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"calibrating {grid.shape[0]} x {grid.shape[1]} x {grid.shape[2]} nodes ...")
     t0 = time.perf_counter()
-    table = calibrate(grid, space=space)
+    table = calibrate(grid, space=space, robust=ns.robust)
     try:
         ns.out.parent.mkdir(parents=True, exist_ok=True)
         paths = table.save(ns.out)

@@ -218,3 +218,27 @@ def test_expected_onset_follows_a_new_operating_point_from_its_first_event():
     assert c.onset_s("opening") == pytest.approx(1.195e-3, abs=1e-9)
     c._update_onset("opening", 1.196e-3, None)
     assert 1.195e-3 <= c.onset_s("opening") <= 1.196e-3
+
+
+def test_a_stop_whose_onset_is_never_seen_gets_one_event_without_its_brake():
+    """A brake that keeps coming before the release (or catches the needle
+    again) hides the onset that would correct it. After three such events
+    the next one fires that stop without a brake; its energy is not told to
+    the optimiser (it did not ask for that pattern); a clean onset ends it."""
+    c = controller()
+    p = c.next_pattern()
+    assert p.t_b_c_us > 0
+    c.tell_energies(1e-4, 1e-4)
+    for _ in range(3):
+        p = c.next_pattern()
+        c._update_onset("closing", p.t_p_c_us * US + 400e-6, p.t_p_c_us * US)   # after the brake
+        c.tell_energies(1e-4, 1e-4)
+    probe = c.next_pattern()
+    assert probe.t_b_c_us == 0 and probe.t_b_o_us > 0        # only the closing brake is dropped
+    told = c.optimiser("closing").n_measurements
+    told_open = c.optimiser("opening").n_measurements
+    c._update_onset("closing", 0.8e-3, None)                 # the probe shows the release
+    c.tell_energies(1e-4, 5e-3)
+    assert c.optimiser("closing").n_measurements == told     # not the asked pattern
+    assert c.optimiser("opening").n_measurements == told_open + 1
+    assert c.next_pattern().t_b_c_us > 0                     # braking again

@@ -15,11 +15,17 @@ The search, per node and stop:
    ensemble of injectors: the nominal one and the spring-preload scatter
    corners (+-5 %). The nominal minimum lies next to a cliff (a brake a few
    us too late lets the needle hit at full speed), and 5 % more or less
-   preload moves that cliff over it; the table must start every cylinder
-   inside the basin, the optimiser then finds each cylinder's own minimum.
-   Coil-resistance scatter needs no ensemble: the Eq. 14 observer reads a
-   high-resistance coil as a hotter one, and the table's temperature axis
-   then gives the right pattern.
+   preload moves that cliff over it; the ensemble mean's minimum therefore
+   lies off the edge by as much as the scatter needs, and the table starts
+   every cylinder inside the basin (scripts/bench_control.py: each scattered
+   cylinder starts within 1.0-1.6x of its own best energy at 12 and 13.5 V,
+   1-5x at 10 V). Coil-resistance scatter needs no ensemble: the Eq. 14
+   observer reads a high-resistance coil as a hotter one, and the table's
+   temperature axis then gives the right pattern.
+4. ``robust=True`` (not the default) takes instead, at each grid point, the
+   worst ensemble-mean W within +-20 us (coarse) / +-10 us (fine): a start
+   far from every cliff, but 5-25x above the cylinders' best energies,
+   which cost the optimiser 10-40 cycles after every operating-point change.
 
 Each candidate is one event (opening candidates without a closing brake and
 vice versa), all through ``simulate_batch`` (both cores). Every function
@@ -311,13 +317,15 @@ def search(ensemble: list[InjectorParameters], op: OperatingPoint,
 def calibrate(grid: LUTGrid = DEFAULT_GRID, params: InjectorParameters | None = None,
               pattern: DrivePattern = DrivePattern(), space: SearchSpace = SearchSpace(),
               preload_rel: float = 0.05, useful_cut: float = 0.2,
-              verbose: bool = True, effects: Sequence[Effect] = ()) -> BaseTable:
+              verbose: bool = True, effects: Sequence[Effect] = (),
+              robust: bool = False) -> BaseTable:
     """The base-value table: :func:`search` (relative to the motion onsets)
     at every node of ``grid``, plus the nominal onsets there. Nodes where
-    the valve does not open in time, or where the best robust opening brake
+    the valve does not open in time, or where the best opening brake
     keeps more than ``useful_cut`` of the no-brake energy, are extrapolated
     along the temperature axis (:func:`_fill_infeasible`). ``effects``: the
-    plant effects of the model the table is calibrated on."""
+    plant effects of the model the table is calibrated on; ``robust``: see
+    the module docstring (step 4)."""
     params = params or default_injector()
     ensemble = preload_ensemble(params, preload_rel)
     U, P, T = grid.axes
@@ -330,7 +338,7 @@ def calibrate(grid: LUTGrid = DEFAULT_GRID, params: InjectorParameters | None = 
             for k, temp in enumerate(T):
                 op = OperatingPoint(float(u), float(p), float(temp))
                 nb = no_brake([params], [op], pattern, effects)[0]
-                ro, rc = search(ensemble, op, pattern, space, effects=effects)
+                ro, rc = search(ensemble, op, pattern, space, effects=effects, robust=robust)
                 values[i, j, k, 0] = (ro.t_p_s, ro.t_b_s)
                 values[i, j, k, 1] = (rc.t_p_s, rc.t_b_s)
                 onsets[i, j, k, 0, 0] = nb.lift_off_s if math.isfinite(nb.lift_off_s) else 0.0

@@ -298,6 +298,13 @@ class ChannelConfig:
     - ``onset_clearance_s``: an event's onset counts only if that stop's
       brake started at least this long after it (20 us: the brake then
       cannot have moved it).
+    - ``onset_probe_after``: after this many events in a row whose onset
+      did not count (the brake came before it, or caught the needle again
+      and delayed it), the next event fires that stop without a brake to
+      see the onset (3). Without it a wrong expected onset can never be
+      corrected: the brake it places keeps every later onset unclean
+      (found at 10 V with a hot coil: the closing brake re-caught the
+      needle for 150 cycles, W at the no-brake level).
     """
 
     dfp_open: DFPConfig = field(default_factory=_dfp_tuned)
@@ -312,6 +319,7 @@ class ChannelConfig:
     learn: bool = True
     learn_fraction: float = 0.8
     onset_clearance_s: float = 20e-6
+    onset_probe_after: int = 3
     onset_learning: float = 0.2
 
     def __post_init__(self) -> None:
@@ -347,6 +355,9 @@ class _StopState:
     n_fences: int = 0
     n_guards: int = 0
     width_hold_s: float | None = None         #: the fixed width of the 1-D mode [s]
+    n_unclean: int = 0                        #: events in a row without a usable onset
+    probing: bool = False                     #: this cycle fires the stop without a brake
+    n_probes: int = 0                         #: onset probes fired
 
 
 # --------------------------------------------------------------------------
@@ -472,7 +483,7 @@ class CylinderController:
             pat = PulsePatternUs(self.limits.t_p_o[0] / US, 0.0, self.limits.t_p_c[0] / US, 0.0)
         elif self._frozen or self._mode is ControlMode.TABLE_ONLY:
             yo, yc = self._table_start("opening"), self._table_start("closing")
-            pat = _pattern_us(yo, yc)
+            pat = self._onset_probes(_pattern_us(yo, yc))
         else:
             # Eqs. 17-18: t = t_b(table, now) + dt(optimiser).
             do = self._stops["opening"].opt.ask()
@@ -485,11 +496,25 @@ class CylinderController:
                 # stays where it was when the mode began.
                 yo[1] = self._hold_width("opening", yo[1])
                 yc[1] = self._hold_width("closing", yc[1])
-            pat = _pattern_us(yo, yc)
+            pat = self._onset_probes(_pattern_us(yo, yc))
             self._asked = True
         pat = self._clip_pattern(pat)
         self.limits.check(pat)           # never fire outside the box
         self._last_pattern = pat
+        return pat
+
+    def _onset_probes(self, pat: PulsePatternUs) -> PulsePatternUs:
+        """``pat`` without the brake of each stop whose onset has not been
+        seen for ``onset_probe_after`` events (see ChannelConfig)."""
+        n = self.config.onset_probe_after
+        for name, st in self._stops.items():
+            st.probing = n > 0 and st.n_unclean >= n
+            if st.probing:
+                st.n_probes += 1
+                if name == "opening":
+                    pat = PulsePatternUs(self.limits.t_p_o[0] / US, 0.0, pat.t_p_c_us, pat.t_b_c_us)
+                else:
+                    pat = PulsePatternUs(pat.t_p_o_us, pat.t_b_o_us, self.limits.t_p_c[0] / US, 0.0)
         return pat
 
     def _hold_width(self, stop: str, width_s: float) -> float:
@@ -556,6 +581,9 @@ class CylinderController:
         elif self._optimising() and self._asked:
             for name, w in (("opening", w_open), ("closing", w_close)):
                 st = self._stops[name]
+                if st.probing:
+                    # not the asked pattern: the optimiser asks it again
+                    continue
                 best_before = st.opt.best_W
                 st.opt.tell(w)
                 self._after_tell(st, w if math.isfinite(best_before) and
@@ -566,10 +594,12 @@ class CylinderController:
     def _update_onset(self, stop: str, value: float | None, brake_s: float | None) -> None:
         """Learn the onset offset from a clean event (``brake_s``: this
         stop's brake position in the event, None without a brake)."""
-        if value is None or not math.isfinite(value):
+        st = self._stops[stop]
+        if value is None or not math.isfinite(value) or (
+                brake_s is not None and brake_s < value + self.config.onset_clearance_s):
+            st.n_unclean += 1
             return
-        if brake_s is not None and brake_s < value + self.config.onset_clearance_s:
-            return
+        st.n_unclean = 0
         hist = self._onset_hist[stop]
         # This cylinder's onsets are learnt into its own onset table too
         # (they depend on the operating point: a cylinder's offset from the
