@@ -19,17 +19,19 @@ the way:
 For each scenario and each of the eight channels (cylinder x stop):
 
 * measurements (engine cycles) after the change until the true energy
-  (Eq. 15) is "within 10 % of the best achievable": primary criterion
+  (Eq. 15) is "within 10 % of the best achievable", ``W <= 1.1 W_best``
+  (``cycles_to_converge``); beside it the looser ``W <= 2 W_best`` and
   ``W <= W_best + 0.1 (W_no_brake - W_best)`` (90 % of the achievable
-  reduction reached); the literal ``W <= 1.1 W_best`` is reported beside it.
-  ``W_best`` comes from a dense offline search on that cylinder's own plant
-  at the scenario's operating point (simulate_batch over a 20 us grid, a
-  5 us grid and a 1 us local refine, ``controller.calibration.search``), of
-  the energy expected over the ECU's rail-pressure ripple (0.5 % RMS). Measurement
-  1 is the first event at the new operating point (it still runs with the
-  old pattern: the supervisor sees the change only in it). For the ramp,
-  the count runs from each supervisor reinitialisation, and the median is
-  over all of them.
+  reduction). ``W_best`` comes from a dense offline search on that
+  cylinder's own plant at the scenario's operating point (simulate_batch
+  over a 20 us grid, a 5 us grid and a 1 us local refine,
+  ``controller.calibration.search``), of the energy expected over the ECU's
+  rail-pressure ripple (0.5 % RMS). Measurement 1 is the first event at the
+  new operating point (the supervisor reads supply and rail pressure just
+  before it and reinitialises from the table, so it already fires the new
+  point's pattern; a coil temperature change is seen through the Eq. 14
+  estimate of an event). For the ramp, the count runs from each supervisor
+  reinitialisation, and the median is over all of them.
 * the final impact velocity and rebound height (median of the last 5
   cycles), the mean energy over the scenario against no brake pulses
   (offline, same plant and operating point) and against the table alone
@@ -211,15 +213,15 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                           if any(d.startswith(tag) for d in r.decisions)] or [0]
             else:
                 starts = [0]
-            cyc = _cycles_until(w, thr, starts)
-            cyc_strict = _cycles_until(w, 1.1 * w_best, starts)
+            cyc = _cycles_until(w, 1.1 * w_best, starts)
+            cyc_90 = _cycles_until(w, thr, starts)
             cyc_2x = _cycles_until(w, 2.0 * w_best, starts)
             last = rows[-5:]
             v_imp = float(np.median([getattr(cr, f"impact_velocity_{key}_m_s") for cr in last]))
             reb = float(np.median([getattr(cr, f"rebound_{key}_m") for cr in last]))
             channels.append({
                 "cylinder": c, "stop": stop,
-                "cycles_to_converge": cyc, "cycles_to_1.1_best": cyc_strict,
+                "cycles_to_converge": cyc, "cycles_to_90pct_reduction": cyc_90,
                 "cycles_to_2_best": cyc_2x, "w_first": float(w[starts[0]]),
                 "w_best": float(np.mean(w_best)), "w_no_brake": float(np.mean(w_nb)),
                 "w_mean": float(np.mean(w)), "w_table_only_mean": float(np.mean(wt)),
@@ -228,7 +230,7 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                 "reduction_vs_no_brake": float(np.mean(w_nb) / np.mean(w)),
                 "reduction_vs_table_only": float(np.mean(wt) / np.mean(w)),
                 "impact_velocity_m_s": v_imp, "rebound_height_m": reb,
-                "within_after_first": _stay_fraction(w, thr),
+                "within_after_first": _stay_fraction(w, 1.1 * w_best),
             })
     firsts = [c for ch in channels for c in ch["cycles_to_converge"]]
     never = sum(1 for c in firsts if c is None)
@@ -241,12 +243,12 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
         red[stop] = float(np.mean([ch["w_no_brake"] for ch in chs]) /
                           np.mean([ch["w_mean"] for ch in chs]))
     red["min_channel"] = float(min(ch["reduction_vs_no_brake"] for ch in channels))
-    strict = [c for ch in channels for c in ch["cycles_to_1.1_best"]]
+    loose = [c for ch in channels for c in ch["cycles_to_90pct_reduction"]]
     two = [c for ch in channels for c in ch["cycles_to_2_best"]]
     return {"median_cycles_to_converge": med,
             "n_never_converged": never,
-            "median_cycles_to_1.1_best": float(np.median([c if c is not None else n + 1
-                                                          for c in strict])),
+            "median_cycles_to_90pct_reduction": float(np.median([c if c is not None else n + 1
+                                                                 for c in loose])),
             "median_cycles_to_2_best": float(np.median([c if c is not None else n + 1
                                                         for c in two])),
             "w_first_over_no_brake": {
@@ -284,15 +286,15 @@ def print_tables(results: dict) -> None:
     for name, res in results["scenarios"].items():
         red = res["energy_reduction_vs_uncontrolled"]
         t = Table(title=f"{name}: median {res['median_cycles_to_converge']:.1f} cycles to "
-                        f"converge, energy x{red['opening']:.0f} (open) / x{red['closing']:.0f} "
+                        f"1.1 W_best, energy x{red['opening']:.0f} (open) / x{red['closing']:.0f} "
                         f"(close) below no brake")
-        for col in ("cyl", "stop", "cycles", "to 2 W_best", "to 1.1 W_best", "W_best", "W first",
+        for col in ("cyl", "stop", "to 1.1 W_best", "to 2 W_best", "to 90 %", "W_best", "W first",
                     "W mean", "final/best", "x below no brake", "x below table",
                     "v_impact [m/s]", "rebound [um]"):
             t.add_column(col, justify="right")
         for ch in res["channels"]:
             cyc = ch["cycles_to_converge"]
-            cs = ch["cycles_to_1.1_best"]
+            cs = ch["cycles_to_90pct_reduction"]
 
             def fmt(v):
                 return ",".join("-" if c is None else str(c) for c in v) if len(v) <= 4 else (
@@ -336,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     print_tables(results)
     summary = {k: {"median_cycles_to_converge": v["median_cycles_to_converge"],
                    "median_cycles_to_2_best": v["median_cycles_to_2_best"],
+                   "median_cycles_to_90pct_reduction": v["median_cycles_to_90pct_reduction"],
                    "energy_reduction_vs_uncontrolled": v["energy_reduction_vs_uncontrolled"],
                    "energy_reduction_vs_table_only": v["energy_reduction_vs_table_only"],
                    "w_first_over_no_brake": v["w_first_over_no_brake"]}
