@@ -70,7 +70,7 @@ def ripple_quadrature(rel_rms: float) -> tuple[tuple[float, float], ...]:
     return ((-a, 1.0 / 6.0), (0.0, 2.0 / 3.0), (a, 1.0 / 6.0))
 
 #: Default grid: 5 x 5 x 7 nodes over 10-16 V, 6-11 bar and -20..160 degC
-#: (~12 min on 2 cores). The temperature axis is the Eq. 14 estimate, which
+#: (~6 min on 2 cores). The temperature axis is the Eq. 14 estimate, which
 #: reads a coil with +-10 % resistance scatter as +-30 K hotter or colder, so
 #: it spans the physical 0-120 degC plus that. Near 10 V the optimum moves
 #: fast with pressure and temperature (the opening force barely exceeds the
