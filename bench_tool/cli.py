@@ -58,12 +58,20 @@ def _cmd_record(args: argparse.Namespace, console: Console) -> int:
     return EXIT_OK
 
 
-def _cmd_replay(args: argparse.Namespace, console: Console) -> int:
-    from .recording import RecordingError, read_frames, replay
+def _read_recording(args: argparse.Namespace, console: Console):
+    """The frames of ``args.file``, or None after one message."""
+    from .recording import RecordingError, read_frames
     try:
-        frames = read_frames(args.file)
+        return read_frames(args.file)
     except RecordingError as exc:
         console.print(f"[red]{exc}[/red]")
+        return None
+
+
+def _cmd_replay(args: argparse.Namespace, console: Console) -> int:
+    from .recording import replay
+    frames = _read_recording(args, console)
+    if frames is None:
         return EXIT_USAGE
     bus = _open_bus(args, console)
     if bus is None:
@@ -97,11 +105,9 @@ def _load_dbc(args: argparse.Namespace, console: Console):
 
 def _read_and_decode(args: argparse.Namespace, console: Console):
     """(frames, decoded frames) of ``args.file`` through the DBC, or None after one message."""
-    from .recording import RecordingError, decode_frames, read_frames
-    try:
-        frames = read_frames(args.file)
-    except RecordingError as exc:
-        console.print(f"[red]{exc}[/red]")
+    from .recording import decode_frames
+    frames = _read_recording(args, console)
+    if frames is None:
         return None
     db = _load_dbc(args, console)
     if db is None:

@@ -266,7 +266,7 @@ def search(ensemble: list[InjectorParameters], op: OperatingPoint,
     achievable" of one cylinder). Energies are the expectation over
     ``ripple`` (see :func:`ripple_quadrature`) and the ensemble, with the
     plant ``effects``."""
-    m_params, m_ops, _ = _members(ensemble, op, ripple)
+    m_params, m_ops, m_w = _members(ensemble, op, ripple)
     nb = no_brake(m_params, m_ops, pattern, effects)
     kw = {"effects": effects, "ripple": ripple}
     co, cc = _relative_candidates(space, pattern, space.coarse_s)
@@ -307,7 +307,6 @@ def search(ensemble: list[InjectorParameters], op: OperatingPoint,
         po, pc, w_o, w_c = all_o[ko], all_c[kc], all_wo[ko], all_wc[kc]
     else:
         po, pc, w_o, w_c = fo[io], fc[ic], wfo[io], wfc[ic]
-    _, _, m_w = _members(ensemble, op, ripple)
     w0_o = float(m_w @ np.array([x.w_open for x in nb]))
     w0_c = float(m_w @ np.array([x.w_close for x in nb]))
     return (StopResult(float(po[0]), float(po[1]), float(w_o), w0_o),

@@ -646,8 +646,6 @@ class CylinderController:
                 # step (up to ~60 us: a cliff hit at full speed).
                 delta = self.base_pattern(st.name) - base_old
                 st.box_lo, st.box_hi = st.box_lo - delta, st.box_hi - delta
-                if st.last_y is not None:
-                    st.last_y = st.last_y - delta
                 opt.translate(delta, self._box(st.name, st))
 
     def _cliff_guard(self, st: _StopState, w_cliff: float) -> bool:
