@@ -27,7 +27,7 @@ import can
 from rich.console import Console
 from rich.live import Live
 
-from .client import BenchClient
+from .client import BenchClient, BenchError
 from .dashboard import DashboardModel, render
 from .recording import decode_frames, read_frames, record
 from .recording_plot import collect, plot_recording
@@ -64,7 +64,7 @@ def _wait_cycles(client, n: int) -> None:
 def run(config: DemoConfig, console: Console) -> int:
     """Run the demo; returns the exit code."""
     from ecu_emulator.can_node import CanNode
-    from ecu_emulator.ecu import Ecu, EcuConfig
+    from ecu_emulator.ecu import Ecu, EcuConfig, warm_up
 
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -77,11 +77,13 @@ def run(config: DemoConfig, console: Console) -> int:
     stop = threading.Event()
     t_start = time.monotonic()
     summaries: list[str] = []
+    failure = ""
 
     with can.Bus(interface="virtual", channel=channel) as ecu_bus, \
             can.Bus(interface="virtual", channel=channel) as bench_bus, \
             can.Bus(interface="virtual", channel=channel) as rec_bus:
         ecu = Ecu(EcuConfig(engine_speed_rpm=3000.0), seed=config.seed)
+        warm_up(ecu.config)   # a fresh clone compiles the plant here, not in the node's first cycle
         node = CanNode(ecu, ecu_bus)
         emulator = threading.Thread(target=node.run, args=(stop,), kwargs={"speed": config.speed},
                                     name="emulator", daemon=True)
@@ -127,6 +129,8 @@ def run(config: DemoConfig, console: Console) -> int:
                             timeout_s=10.0)
             _wait_cycles(client, config.settle_cycles // 2)
             summaries.append(_phase_summary(client, "3. after the bench's reinit of cylinder 1:"))
+        except BenchError as exc:
+            failure = str(exc)
         finally:
             stop.set()
             model.stop()
@@ -139,6 +143,9 @@ def run(config: DemoConfig, console: Console) -> int:
 
     for s in summaries:
         console.print(s)
+    if failure:
+        console.print(f"[red]demo stopped: {failure}[/red] (recording kept: {rec_path})")
+        return 1
     frames = read_frames(rec_path)
     import cantools
     from .client import find_dbc

@@ -211,18 +211,14 @@ def main(argv: list[str] | None = None) -> int:
 def _run(ns: argparse.Namespace) -> int:
     config = check_options(ns)
     from .can_node import CanNode, DbcContract
-    from .ecu import Ecu
+    from .ecu import Ecu, warm_up
 
     try:
         contract = DbcContract(ns.dbc)
     except FileNotFoundError as exc:
         raise UsageError(str(exc)) from None
     ecu = Ecu(seed=ns.seed)
-    # Compile (numba) with a throwaway Ecu before the bus goes live: the first
-    # engine cycle would otherwise block the node for ~0.5 s (more on a loaded host).
-    t0 = time.monotonic()
-    Ecu(config=ecu.config, seed=ns.seed).step()
-    log.info("warm-up %.2f s", time.monotonic() - t0)
+    log.info("warm-up %.2f s", warm_up(ecu.config))
 
     stop = threading.Event()
 

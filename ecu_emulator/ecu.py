@@ -24,6 +24,7 @@ The emulated world (what a real ECU cannot see, used for the plant and the
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -497,6 +498,17 @@ class Ecu:
             impact_velocity_close_m_s=abs(fc.v_before_m_s) if fc is not None else 0.0,
             rebound_open_m=_rebound(tr, "pole"), rebound_close_m=_rebound(tr, "seat"),
             coil_temp_true_C=float(tr.operating_point.coil_temp_C))
+
+
+def warm_up(config: EcuConfig | None = None) -> float:
+    """Compile the plant's integrator (numba; cached on disk after the first
+    run) by stepping a throwaway :class:`Ecu` once; returns the seconds it
+    took. Call it before a bus goes live: on a cold cache the first engine
+    cycle takes several seconds, and a node blocked that long looks like an
+    ECU that does not answer."""
+    t0 = time.monotonic()
+    Ecu(config).step()
+    return time.monotonic() - t0
 
 
 def _reason(name: str) -> ReinitReason:

@@ -37,7 +37,7 @@ pytest.importorskip("ecu_emulator.ecu", reason="ecu_emulator/ecu.py not there ye
 
 from ecu_emulator import cli  # noqa: E402
 from ecu_emulator.can_node import CanNode  # noqa: E402
-from ecu_emulator.ecu import Ecu  # noqa: E402
+from ecu_emulator.ecu import Ecu, warm_up  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
@@ -48,22 +48,11 @@ OP = dict(n_engine_rpm=6000.0, t_inj_us=4500.0, u_supply_V=13.5, p_gas_bar=8.0, 
 
 # ---------------------------------------------------------------------------- rigs
 
-_WARM = []
-
-
-def _warm_up():
-    """Compile the plant once per process (a throwaway Ecu), as the CLI does, so the
-    first engine cycle of a test does not block its node for the JIT."""
-    if not _WARM:
-        Ecu(seed=99).step()
-        _WARM.append(True)
-
-
 class InProcessEmulator:
     """The real Ecu behind a CanNode, run freely (``speed=None``) in a thread."""
 
     def __init__(self, seed: int = 0):
-        _warm_up()
+        warm_up()                       # as the CLI does: no JIT in the node's first cycle
         self.channel = f"integration-{uuid.uuid4().hex}"
         self.node_bus = can.Bus(interface="virtual", channel=self.channel)
         self.ecu = Ecu(seed=seed)
