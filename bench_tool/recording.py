@@ -76,6 +76,7 @@ def record(bus: can.BusABC, path: str | Path, stop: threading.Event | None = Non
             msg = bus.recv(timeout=0.05)
             if msg is None:
                 continue
+            _fit_channel(msg)
             writer(msg)
             frames += 1
             if on_frame is not None:
@@ -83,6 +84,16 @@ def record(bus: can.BusABC, path: str | Path, stop: threading.Event | None = Non
     finally:
         writer.stop()
     return RecordStats(path, frames, time.monotonic() - t0)
+
+
+def _fit_channel(msg: can.Message) -> None:
+    """BLF stores the channel as a 16-bit number taken from the trailing digits
+    of the bus's channel name; a name such as a virtual bus's
+    ``bench-demo-5a70123`` gives 70123 and the writer raises. Such a channel
+    is written as the format's default channel instead (in place)."""
+    number = can.util.channel2int(msg.channel)
+    if number is not None and not 0 <= number <= 0xFFFF:
+        msg.channel = None
 
 
 def read_frames(path: str | Path) -> list[can.Message]:

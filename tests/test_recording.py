@@ -107,3 +107,20 @@ def test_record_to_unwritable_place_is_a_clear_error(tmp_path):
     with can.Bus(interface="virtual", channel=ch) as bus:
         with pytest.raises(RecordingError, match="cannot write"):
             record(bus, tmp_path / "no" / "such" / "dir" / "x.asc", max_frames=1)
+
+
+@pytest.mark.parametrize("suffix", FORMATS)
+def test_a_channel_name_ending_in_a_large_number_still_records(tmp_path, db, suffix):
+    """A virtual bus named like ``...-5a70123`` (the demo's uuid names) gives the
+    BLF writer channel 70123, beyond its 16-bit field: every frame is still written."""
+    ch = f"test-rec-{uuid.uuid4().hex[:6]}-70123"
+    path = tmp_path / f"rec{suffix}"
+    frames = ecu_like_frames(db)[:8]
+    with can.Bus(interface="virtual", channel=ch) as rx, can.Bus(interface="virtual", channel=ch) as tx:
+        for f in frames:
+            tx.send(f)
+        stats = record(rx, path, max_frames=len(frames), duration_s=5.0)
+    assert stats.frames == len(frames)
+    back = read_frames(path)
+    assert [(m.arbitration_id, bytes(m.data)) for m in back] == \
+        [(m.arbitration_id, bytes(m.data)) for m in frames]
