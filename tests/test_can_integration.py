@@ -401,13 +401,22 @@ def test_flood_of_bad_frames_is_counted_and_the_ecu_keeps_running():
                 sent += 1
             time.sleep(0.002)
         assert time.monotonic() - t0 >= 2.0
-        st = client.wait_for(
-            lambda: (s := client.status()) and sum(s.reject_counters.values()) >= sent - 1
-            and len(s.reject_counters) == 6 and s, 20)
-        rc = st.reject_counters
-        # the replayed heartbeat: CRC-valid once (accepted or counter), then always counter
-        assert rc["unknown_id"] >= sent // 4 - 1 and rc["length"] >= sent // 4 - 1
-        assert rc["crc"] >= sent // 4 - 1 and rc["counter"] >= sent // 4 - 2
+        # Each reason is waited for on its own: the counters come in two pages sent at
+        # different times, and the bench's own heartbeats add to "counter", so a sum
+        # over one snapshot can reach the total before the other page has caught up.
+        # The replayed heartbeat is CRC-valid: accepted (or counter) once, then counter.
+        wanted = {"unknown_id": sent // 4, "length": sent // 4, "crc": sent // 4,
+                  "counter": sent // 4 - 1}
+        seen: dict[str, int] = {}
+
+        def all_counted():
+            seen.update(client.status().reject_counters)
+            return all(seen.get(k, -1) >= n for k, n in wanted.items())
+
+        try:
+            client.wait_for(all_counted, 20)
+        except WaitTimeout:
+            pytest.fail(f"rejections not all counted: wanted {wanted}, last seen {seen}")
         assert client.next_cycles(3, timeout_s=10)[-1].engine_cycle > before
         client.wait_for(lambda: client.status().state in ("running", "degraded"), 15)
         assert client.ping().result == "accepted"
