@@ -59,7 +59,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, TypeVar
+from typing import Any, Callable, Mapping, TypeVar
 
 import can
 import cantools
@@ -324,6 +324,46 @@ class _Listener(can.Listener):
 
 # ----------------------------------------------------------------------------- client
 
+class CycleStream:
+    """Iterator over the engine cycles one :class:`BenchClient` receives, from
+    its creation on (see :meth:`BenchClient.cycle_reports`)."""
+
+    def __init__(self, client: BenchClient, q: queue.Queue, timeout_s: float):
+        self._client = client
+        self._queue = q
+        self._timeout_s = timeout_s
+        self._closed = False
+
+    def __iter__(self) -> CycleStream:
+        return self
+
+    def __next__(self) -> CycleReport:
+        if self._closed:
+            raise StopIteration
+        try:
+            item = self._queue.get(timeout=self._timeout_s)
+        except queue.Empty:
+            raise NoEcuResponse(self._client._silence_message("cycle reports")) from None
+        if isinstance(item, Exception):
+            raise NoEcuResponse(f"bus failed: {item}") from item
+        return item
+
+    def close(self) -> None:
+        """Stop buffering; iterating afterwards ends at once."""
+        if not self._closed:
+            self._closed = True
+            self._client._unsubscribe(self._queue)
+
+    def __enter__(self) -> CycleStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:   # a stream left behind must not buffer forever
+        self.close()
+
+
 class BenchClient:
     """The bench side of the CAN contract on one python-can bus (which the caller owns).
 
@@ -581,41 +621,37 @@ class BenchClient:
             return out
         with self._lock:
             in_progress = self._cur_cycle if self._cur_groups else None
-        for cycle in self.cycle_reports(timeout_s=timeout_s):
-            if in_progress is not None and cycle.engine_cycle == in_progress:
-                continue    # partly received before the call: computed before it
-            in_progress = None
-            out.append(cycle)
-            if len(out) >= n:
-                return out
+        with self.cycle_reports(timeout_s=timeout_s) as stream:
+            for cycle in stream:
+                if in_progress is not None and cycle.engine_cycle == in_progress:
+                    continue    # partly received before the call: computed before it
+                in_progress = None
+                out.append(cycle)
+                if len(out) >= n:
+                    break
         return out
 
-    def cycle_reports(self, timeout_s: float | None = None) -> Iterator[CycleReport]:
-        """Iterate over engine cycles as they arrive, from the first ``next()`` on.
+    def cycle_reports(self, timeout_s: float | None = None) -> CycleStream:
+        """Engine cycles as they arrive, buffered from this call on.
 
-        Cycles are buffered while the caller does not iterate (up to
-        ``report_queue``), so a long-lived iterator can return old cycles: use
-        :meth:`next_cycles` to wait for cycles after an event. Raises
-        :class:`NoEcuResponse` when no cycle arrives within ``timeout_s``
+        Cycles are kept while the caller does not iterate (up to
+        ``report_queue``, oldest dropped first), so a stream opened before an
+        event sees every cycle after it; a long-lived stream returns old cycles,
+        so use :meth:`next_cycles` to wait for cycles after an event. Iterating
+        raises :class:`NoEcuResponse` when no cycle arrives within ``timeout_s``
         (default ``response_timeout_s``; pass more at very low engine speed).
+        Close the stream (or use it as a context manager) when done with it.
         """
         q: queue.Queue = queue.Queue(maxsize=self._report_queue)
         with self._lock:
             self._subscribers.append(q)
         wait = self.response_timeout_s if timeout_s is None else timeout_s
-        try:
-            while True:
-                try:
-                    item = q.get(timeout=wait)
-                except queue.Empty:
-                    raise NoEcuResponse(self._silence_message("cycle reports")) from None
-                if isinstance(item, Exception):
-                    raise NoEcuResponse(f"bus failed: {item}") from item
-                yield item
-        finally:
-            with self._lock:
-                if q in self._subscribers:
-                    self._subscribers.remove(q)
+        return CycleStream(self, q, wait)
+
+    def _unsubscribe(self, q: queue.Queue) -> None:
+        with self._lock:
+            if q in self._subscribers:
+                self._subscribers.remove(q)
 
     # ------------------------------------------------------------- commands
 

@@ -211,7 +211,10 @@ def test_reports_status_and_cycle_grouping(bench):
         for r in c.cylinders:
             assert r.complete and r.pattern is not None and r.w_open_true is not None
             assert 0 <= r.w_open <= 1 and 0 <= r.w_close <= 1
-    st = bench.status()
+    # a status sent after those cycles: one sent before the first injection carries the
+    # DBC start value (0 V), and five cycles can all arrive within one status period
+    after = cycles[-1].cylinders[-1].rx_time
+    st = bench.wait_for(lambda: (s := bench.status()).rx_time > after and s, 5)
     assert st.state in ("running", "degraded")
     assert st.u_supply_meas_V == pytest.approx(13.5, abs=0.5)
     assert st.p_gas_meas_bar == pytest.approx(8.0, abs=0.5)
@@ -332,25 +335,32 @@ def test_manual_override_obeyed_and_rejected_outside_safe_limits(bench):
 
 
 def test_heartbeat_loss_safe_state_and_recovery(bench):
+    # a bench reinit first, so that a "fault" reason seen later comes from this recovery
+    # and not from a safe state an earlier test left on the shared emulator
+    assert bench.request_reinit().result == "accepted"
     next_cycles(bench, 3)
     bench.stop_heartbeat()
     st = bench.wait_for(lambda: (s := bench.status()).state == "safe_state" and s, 15)
     assert st.flags["HeartbeatLost"]
-    next_cycles(bench, 3)     # the engine keeps running
+    frozen = next_cycles(bench, 3)     # the engine keeps running
+    assert all(r.reinit_reason_open != "fault" for c in frozen for r in c.cylinders)
     with pytest.raises(CommandRejected, match="rejected_state"):
         bench.request_reinit()
-    bench.start_heartbeat()
-    st = bench.wait_for(lambda: (s := bench.status()).state != "safe_state" and s, 15)
-    assert not st.flags["HeartbeatLost"]
-    assert bench.ping().result == "accepted"
     # the optimisers restart from the table after the safe state (reason fault). Each
     # cylinder must show it; not necessarily all in one cycle, since the supervisor may
     # reinitialise one again (e.g. its coil temperature moved) before the last shows it.
-    seen = {c for c in (1, 2, 3, 4) if (r := bench.latest(c)) and r.reinit_reason_open == "fault"}
-    deadline = time.monotonic() + 15
-    while seen != {1, 2, 3, 4} and time.monotonic() < deadline:
-        for cycle in bench.next_cycles(1):
+    # The stream is opened first so that no report after the recovery is missed.
+    with bench.cycle_reports(timeout_s=10) as reports:
+        bench.start_heartbeat()
+        st = bench.wait_for(lambda: (s := bench.status()).state != "safe_state" and s, 15)
+        assert not st.flags["HeartbeatLost"]
+        assert bench.ping().result == "accepted"
+        seen: set[int] = set()
+        deadline = time.monotonic() + 15
+        for cycle in reports:
             seen |= {r.cylinder for r in cycle.cylinders if r.reinit_reason_open == "fault"}
+            if seen == {1, 2, 3, 4} or time.monotonic() > deadline:
+                break
     assert seen == {1, 2, 3, 4}
     assert bench.request_reinit().result == "accepted"
 
@@ -368,6 +378,21 @@ def test_invalid_requests_are_clear_errors(bench):
         bench.set_manual_pattern(1, 9000, 1, 1, 1)
     with pytest.raises(WaitTimeout):
         bench.wait_for(lambda: False, 0.2)
+
+
+def test_a_cycle_stream_buffers_from_its_creation_and_stops_when_closed(bench):
+    """Cycles that complete between cycle_reports() and the first next() are not lost
+    (a stream opened before a command sees every cycle after it)."""
+    start = next_cycles(bench, 1)[-1].engine_cycle
+    stream = bench.cycle_reports(timeout_s=10)
+    bench.wait_for(lambda: (r := bench.latest(2)) and r.engine_cycle >= start + 4, 10)
+    first = next(stream)
+    assert first.engine_cycle <= start + 2
+    following = [next(stream).engine_cycle for _ in range(3)]
+    assert following == list(range(first.engine_cycle + 1, first.engine_cycle + 4))
+    stream.close()
+    with pytest.raises(StopIteration):
+        next(stream)
 
 
 def test_flood_of_bad_frames_is_counted_and_the_ecu_keeps_running():
