@@ -158,3 +158,26 @@ def test_lut_from_the_corrected_model(recording, tmp_path, capsys):
 def test_lut_bad_name(recording, tmp_path, capsys):
     assert main(["identify", str(recording), "--lut", str(tmp_path / "lut.txt"), *FAST]) == 2
     assert ".json or .npz" in capsys.readouterr().err
+
+
+def test_watchdog_ends_a_stuck_simulation_with_one_message():
+    """A batch simulation that does not return (the compiled plant cannot be
+    interrupted) ends the process with exit 1 and one line naming the batch;
+    time spent outside a batch is not watched."""
+    import subprocess
+    import sys
+    script = (
+        "import time\n"
+        "from bench_tool.identify.evaluate import Watchdog, _watched\n"
+        "with Watchdog(limit_s=1.0):\n"
+        "    time.sleep(2.5)\n"
+        "    print('idle ok', flush=True)\n"
+        "    with _watched('12 events, effects none'):\n"
+        "        time.sleep(60)\n"
+        "print('not reached')\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=45)
+    assert proc.returncode == 1
+    assert proc.stdout.split() == ["idle", "ok"]
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and "did not return within 1 s (12 events, effects none)" in err[0]

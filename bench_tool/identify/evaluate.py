@@ -8,12 +8,14 @@ is one parallel call. The prediction is sampled at the measured times.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -32,43 +34,60 @@ class Prediction:
     trace: Trace
 
 
-class _Heartbeat:
-    """When the current batch simulation started (None between calls)."""
-
-    started: float | None = None
-    what: str = ""
-
-
-_HEARTBEAT = _Heartbeat()
-
-
 class Watchdog:
     """Ends the process with one clear message if one batch simulation runs longer than
-    ``limit_s`` (the compiled plant cannot be interrupted; a known plant bug can make a
-    simulation loop forever, see the report of issue 6). For command-line use only."""
+    ``limit_s``: the compiled plant cannot be interrupted, and a plant bug can make a
+    simulation loop forever (one did: a needle released and pushed back within one
+    integrator step, fixed in ``ecu_emulator.plant._kernel``). For command-line use
+    only; batches run inside ``with Watchdog():`` in this thread are watched."""
 
     def __init__(self, limit_s: float = 120.0, exit_code: int = 1):
         self.limit_s = limit_s
         self.exit_code = exit_code
+        self._started: float | None = None     # monotonic start of the running batch
+        self._what = ""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._token: contextvars.Token | None = None
+
+    @contextlib.contextmanager
+    def batch(self, what: str) -> Iterator[None]:
+        """Watch one batch simulation (``what`` names it in the message)."""
+        self._what, self._started = what, time.monotonic()
+        try:
+            yield
+        finally:
+            self._started = None
 
     def _watch(self) -> None:
         while not self._stop.wait(1.0):
-            t0 = _HEARTBEAT.started
+            t0 = self._started
             if t0 is not None and time.monotonic() - t0 > self.limit_s:
                 sys.stderr.write(f"error: a plant simulation did not return within "
-                                 f"{self.limit_s:.0f} s ({_HEARTBEAT.what}); this is a plant bug "
+                                 f"{self.limit_s:.0f} s ({self._what}); this is a plant bug "
                                  "(an endless impact loop at a stop), not bad input\n")
                 sys.stderr.flush()
                 os._exit(self.exit_code)
 
     def __enter__(self) -> "Watchdog":
+        self._token = _ACTIVE_WATCHDOG.set(self)
         self._thread.start()
         return self
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
+        if self._token is not None:
+            _ACTIVE_WATCHDOG.reset(self._token)
+
+
+#: The watchdog of the enclosing ``with Watchdog():`` (None outside one).
+_ACTIVE_WATCHDOG: contextvars.ContextVar[Watchdog | None] = contextvars.ContextVar(
+    "active_watchdog", default=None)
+
+
+def _watched(what: str) -> contextlib.AbstractContextManager:
+    watchdog = _ACTIVE_WATCHDOG.get()
+    return watchdog.batch(what) if watchdog is not None else contextlib.nullcontext()
 
 
 def sample_trace(trace: Trace, setup: EventSetup, column: np.ndarray) -> np.ndarray:
@@ -105,12 +124,8 @@ def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
             ops.append(s.op)
             pats.append(s.pattern)
         effects = built[members[0][0]][1]
-        _HEARTBEAT.what = f"{len(plist)} events, effects {[e.name for e in effects] or 'none'}"
-        _HEARTBEAT.started = time.monotonic()
-        try:
+        with _watched(f"{len(plist)} events, effects {[e.name for e in effects] or 'none'}"):
             traces = simulate_batch(plist, ops, pats, effects=effects, sample_rate_hz=key[2])
-        finally:
-            _HEARTBEAT.started = None
         for (k, e), tr in zip(members, traces):
             s = setups[e]
             out[k][e] = Prediction(sample_trace(tr, s, tr.i_coil_A),

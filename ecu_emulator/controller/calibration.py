@@ -161,9 +161,9 @@ def no_brake(params_list: list[InjectorParameters], ops: list[OperatingPoint],
     return out
 
 
-def _relative_candidates(space: SearchSpace, pattern: DrivePattern,
-                         step: float) -> tuple[np.ndarray, np.ndarray]:
+def _coarse_candidates(space: SearchSpace) -> tuple[np.ndarray, np.ndarray]:
     """Coarse candidate lists (N, 2) of (position after onset, width) [s]."""
+    step = space.coarse_s
     o = np.array([(a, b) for a in _axis(*space.open_after_onset_s, step)
                   for b in _axis(*space.open_tb_s, step)])
     c = np.array([(a, b) for a in _axis(*space.close_after_onset_s, step)
@@ -242,11 +242,23 @@ def _grid_max_filter(cand: np.ndarray, w: np.ndarray, radius_s: float) -> np.nda
     return out
 
 
-def _fine(best: np.ndarray, space: SearchSpace) -> np.ndarray:
-    half = space.fine_half_s + space.robust_fine_s
-    d = _axis(-half, half, space.fine_s)
-    pts = np.array([(best[0] + a, best[1] + b) for a in d for b in d])
-    return pts[(pts[:, 0] >= 0) & (pts[:, 1] >= 0)]
+def _around(centre: np.ndarray, half_s: float, step_s: float) -> np.ndarray:
+    """A square grid (N, 2) of ``step_s`` within +-``half_s`` of ``centre``
+    (no negative position or width)."""
+    d = _axis(-half_s, half_s, step_s)
+    pts = np.array([(centre[0] + a, centre[1] + b) for a in d for b in d])
+    return pts[np.all(pts >= 0, axis=1)]
+
+
+def _robust_pick(cand: np.ndarray, w: np.ndarray, centre: np.ndarray,
+                 space: SearchSpace) -> tuple[np.ndarray, float]:
+    """The fine candidate whose worst W within ``robust_fine_s`` is lowest,
+    among those inside the fine window proper (all their neighbours were
+    evaluated); returns it and its own W."""
+    worst = _grid_max_filter(cand, w, space.robust_fine_s)
+    inner = np.max(np.abs(cand - centre), axis=1) <= space.fine_half_s + 1e-9
+    k = int(np.argmin(np.where(inner, worst, np.inf)))
+    return cand[k], float(w[k])
 
 
 def search(ensemble: list[InjectorParameters], op: OperatingPoint,
@@ -263,54 +275,48 @@ def search(ensemble: list[InjectorParameters], op: OperatingPoint,
     ``relative`` the positions are after each member's motion onset (the
     table's coordinates), else absolute (from the nominal member's onset
     window); ``robust=False`` gives the plain minimum (the "best
-    achievable" of one cylinder). Energies are the expectation over
-    ``ripple`` (see :func:`ripple_quadrature`) and the ensemble, with the
-    plant ``effects``."""
+    achievable" of one cylinder), refined on a 1 us grid. Energies are the
+    expectation over ``ripple`` (see :func:`ripple_quadrature`) and the
+    ensemble, with the plant ``effects``."""
     m_params, m_ops, m_w = _members(ensemble, op, ripple)
     nb = no_brake(m_params, m_ops, pattern, effects)
-    kw = {"effects": effects, "ripple": ripple}
-    co, cc = _relative_candidates(space, pattern, space.coarse_s)
-    onsets: list[NoBrake] | None = nb
+
+    def evaluate(opening: np.ndarray, closing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return evaluate_candidates(ensemble, op, opening, closing, pattern,
+                                   nb if relative else None, effects, ripple)
+
+    co, cc = _coarse_candidates(space)
     if not relative:
-        onsets = None
         k0 = min(range(len(ripple)), key=lambda k: abs(ripple[k][0]))   # nominal pressure
         co = co + [nb[k0].lift_off_s, 0.0]
         cc = cc + [nb[k0].release_s, 0.0]
-    wo, wc = evaluate_candidates(ensemble, op, co, cc, pattern, onsets, **kw)
-    rc_ = space.robust_coarse_s if robust else 0.0
-    rf_ = space.robust_fine_s if robust else 0.0
-    jo = int(np.argmin(_grid_max_filter(co, wo, rc_)))
-    jc = int(np.argmin(_grid_max_filter(cc, wc, rc_)))
-    fo, fc = _fine(co[jo], space), _fine(cc[jc], space)
-    wfo, wfc = evaluate_candidates(ensemble, op, fo, fc, pattern, onsets, **kw)
-    ro_, rcl = _grid_max_filter(fo, wfo, rf_), _grid_max_filter(fc, wfc, rf_)
-    # Keep the robust choice inside the fine window proper (its neighbours measured).
-    inner_o = np.max(np.abs(fo - co[jo]), axis=1) <= space.fine_half_s + 1e-9
-    inner_c = np.max(np.abs(fc - cc[jc]), axis=1) <= space.fine_half_s + 1e-9
-    io = int(np.argmin(np.where(inner_o, ro_, np.inf)))
-    ic = int(np.argmin(np.where(inner_c, rcl, np.inf)))
-    if not robust:
+    wo, wc = evaluate(co, cc)
+    r_coarse = space.robust_coarse_s if robust else 0.0
+    best_o = co[int(np.argmin(_grid_max_filter(co, wo, r_coarse)))]
+    best_c = cc[int(np.argmin(_grid_max_filter(cc, wc, r_coarse)))]
+    fine_half = space.fine_half_s + space.robust_fine_s
+    fo, fc = _around(best_o, fine_half, space.fine_s), _around(best_c, fine_half, space.fine_s)
+    wfo, wfc = evaluate(fo, fc)
+    if robust:
+        po, w_o = _robust_pick(fo, wfo, best_o, space)
+        pc, w_c = _robust_pick(fc, wfc, best_c, space)
+    else:
         all_o, all_wo = np.vstack([co, fo]), np.concatenate([wo, wfo])
         all_c, all_wc = np.vstack([cc, fc]), np.concatenate([wc, wfc])
-        ko, kc = int(np.argmin(all_wo)), int(np.argmin(all_wc))
         if space.refine_s > 0:
             # Local refine: a 1 us grid around the best point (the plain
             # minimum sits at a cliff edge, so the last us matter).
-            d = _axis(-space.refine_half_s, space.refine_half_s, space.refine_s)
-            ro_ = np.array([all_o[ko] + (a, b) for a in d for b in d])
-            rc2 = np.array([all_c[kc] + (a, b) for a in d for b in d])
-            ro_, rc2 = ro_[np.all(ro_ >= 0, axis=1)], rc2[np.all(rc2 >= 0, axis=1)]
-            wro, wrc = evaluate_candidates(ensemble, op, ro_, rc2, pattern, onsets, **kw)
-            all_o, all_wo = np.vstack([all_o, ro_]), np.concatenate([all_wo, wro])
-            all_c, all_wc = np.vstack([all_c, rc2]), np.concatenate([all_wc, wrc])
-            ko, kc = int(np.argmin(all_wo)), int(np.argmin(all_wc))
-        po, pc, w_o, w_c = all_o[ko], all_c[kc], all_wo[ko], all_wc[kc]
-    else:
-        po, pc, w_o, w_c = fo[io], fc[ic], wfo[io], wfc[ic]
+            ro = _around(all_o[int(np.argmin(all_wo))], space.refine_half_s, space.refine_s)
+            rc = _around(all_c[int(np.argmin(all_wc))], space.refine_half_s, space.refine_s)
+            wro, wrc = evaluate(ro, rc)
+            all_o, all_wo = np.vstack([all_o, ro]), np.concatenate([all_wo, wro])
+            all_c, all_wc = np.vstack([all_c, rc]), np.concatenate([all_wc, wrc])
+        ko, kc = int(np.argmin(all_wo)), int(np.argmin(all_wc))
+        po, pc, w_o, w_c = all_o[ko], all_c[kc], float(all_wo[ko]), float(all_wc[kc])
     w0_o = float(m_w @ np.array([x.w_open for x in nb]))
     w0_c = float(m_w @ np.array([x.w_close for x in nb]))
-    return (StopResult(float(po[0]), float(po[1]), float(w_o), w0_o),
-            StopResult(float(pc[0]), float(pc[1]), float(w_c), w0_c))
+    return (StopResult(float(po[0]), float(po[1]), w_o, w0_o),
+            StopResult(float(pc[0]), float(pc[1]), w_c, w0_c))
 
 
 def calibrate(grid: LUTGrid = DEFAULT_GRID, params: InjectorParameters | None = None,
