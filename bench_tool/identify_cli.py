@@ -87,7 +87,7 @@ def add_identify_subcommands(subparsers) -> None:
         description="Fit the paper's model to measured events, diagnose the residual, test the "
                     "library of candidate effects on held-out data, add what pays, report before "
                     "and after.")
-    ide.add_argument("files", nargs="*", metavar="FILE", help="measurement files (CSV v1)")
+    ide.add_argument("files", nargs="*", metavar="FILE", help="measurement files (CSV v1, or MDF4 with --channels)")
     ide.add_argument("--validate", nargs="+", default=[], metavar="FILE",
                      help="held-out files (default: every third event of FILE...)")
     ide.add_argument("--report", metavar="DIR", help="write report.md, plots and result.json here")
@@ -110,6 +110,9 @@ def add_identify_subcommands(subparsers) -> None:
     ide.add_argument("--max-iter", type=_positive_int, default=40,
                      help="function evaluations per fit (default 40)")
     ide.add_argument("--no-lift", action="store_true", help="ignore recorded lift")
+    ide.add_argument("--channels", metavar="COLUMN=CHANNEL,...",
+                     help="channel map for MDF4 files, e.g. u_coil_V=CH1,i_coil_A=CH2[mA],lift_m=Lift "
+                          "(units converted; default: channels named after the columns)")
     ide.add_argument("--no-progress", action="store_true", help="no progress bar")
     ide.set_defaults(handler=cmd_identify)
 
@@ -206,7 +209,11 @@ def cmd_identify(args: argparse.Namespace, console=None) -> int:
                                  f"known: {', '.join(EFFECTS)}")
         if args.max_effects < 0:
             raise ValueError("--max-effects must be >= 0")
-        opts = IdentifyOptions(preset=args.model, prior=prior, free=free, candidates=cands,
+        channels = None
+        if args.channels:
+            from .identify.mdf import parse_channel_map
+            channels = parse_channel_map(args.channels)
+        opts = IdentifyOptions(preset=args.model, prior=prior, free=free, candidates=cands, channels=channels,
                                use_lift=not args.no_lift, max_iter=args.max_iter,
                                max_effects=args.max_effects,
                                progress=not args.no_progress and sys.stderr.isatty())

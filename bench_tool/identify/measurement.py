@@ -37,6 +37,10 @@ file. What the reader accepts, precisely:
   every non-empty cell is a number, otherwise as text arrays. ``nan``/``inf``
   are rejected there too.
 
+:func:`read_measurement` also reads ASAM MDF4 files (recognised by their
+first bytes) through a channel map; :mod:`.mdf` holds those rules, which are
+this module's with channels and samples for columns and lines.
+
 Writing (:func:`write_measurement`) uses Python's shortest round-trip ``repr``
 for floats (at most 17 significant digits), so reading a written file gives
 bit-identical arrays.
@@ -660,6 +664,26 @@ def _convert_extra(cells: Sequence[str]):
     return np.array(cells, dtype=str), None
 
 
+def _value_problem(name: str, values: np.ndarray, known: np.ndarray | None) -> tuple[int, str] | None:
+    """The value rules of ``drive`` and ``cylinder``: (first bad row, reason), or None.
+
+    ``known`` masks the rows that hold a value (None: all do). Shared by the
+    CSV and the MDF readers.
+    """
+    if name == "drive":
+        wrong, what = ~np.isin(values, DRIVE_STATES), "drive must be 0 (off), 1 (supply) or 2 (low-current sense)"
+    elif name == "cylinder":
+        wrong, what = values < 1, "cylinder numbers are 1-based"
+    else:
+        return None
+    if known is not None:
+        wrong &= known
+    if not wrong.any():
+        return None
+    row = int(np.argmax(wrong))
+    return row, f"{what}, got {values[row]}"
+
+
 def _check_cells(table: _Table, names: list[str]):
     """Parse every column; return parsed values, empty masks and cell problems."""
     problems: list[tuple[int, int, str, str]] = []  # (row, header position, column, reason)
@@ -670,19 +694,10 @@ def _check_cells(table: _Table, names: list[str]):
         if name in KNOWN_COLUMNS:
             integer = name in ("event", "drive", "cylinder")
             values, empty, bad = _convert(cells, integer, allow_empty=name not in REQUIRED_COLUMNS)
-            known = None if empty is None else ~empty
-            if bad is None and name == "drive":
-                wrong = ~np.isin(values, DRIVE_STATES) if known is None else known & ~np.isin(values, DRIVE_STATES)
-                if wrong.any():
-                    row = int(np.argmax(wrong))
-                    bad = (row, f"drive must be 0 (off), 1 (supply) or 2 (low-current sense), got {values[row]}")
-                elif empty is not None:
-                    values[empty] = DRIVE_UNKNOWN
-            if bad is None and name == "cylinder":
-                wrong = values < 1 if known is None else known & (values < 1)
-                if wrong.any():
-                    row = int(np.argmax(wrong))
-                    bad = (row, f"cylinder numbers are 1-based, got {values[row]}")
+            if bad is None:
+                bad = _value_problem(name, values, None if empty is None else ~empty)
+            if bad is None and name == "drive" and empty is not None:
+                values[empty] = DRIVE_UNKNOWN
             if bad is not None:
                 # The cells before the bad one are valid; the event rules still
                 # need them to find an earlier problem.
@@ -697,8 +712,11 @@ def _check_cells(table: _Table, names: list[str]):
     return parsed, empties, problems
 
 
-def _check_events(parsed, empties, good: int, pos_of: dict[str, int], line_of) -> list[tuple[int, int, str, str]]:
-    """Event rules over the first ``good`` rows (all their cells are valid)."""
+def _check_events(parsed, empties, good: int, pos_of: dict[str, int], where) -> list[tuple[int, int, str, str]]:
+    """Event rules over the first ``good`` rows (all their cells are valid).
+
+    ``where(row)`` names a row in a message ("line 7", "sample 12 (...)").
+    """
     problems: list[tuple[int, int, str, str]] = []
     event = parsed["event"][:good]
     time_s = parsed["time_s"][:good]
@@ -710,7 +728,7 @@ def _check_events(parsed, empties, good: int, pos_of: dict[str, int], line_of) -
         if number in first_run_row:
             problems.append(
                 (row, pos_of["event"], "event",
-                 f"event {number} already appeared from line {line_of(first_run_row[number])}; "
+                 f"event {number} already appeared from {where(first_run_row[number])}; "
                  "rows of an event must be contiguous")
             )
             break
@@ -801,7 +819,8 @@ def _read(path: Path) -> Measurement:
     # where every value is known; the earliest problem of all is reported.
     good = min([p[0] for p in problems] + [table.n_rows])
     if good > 0:
-        problems += _check_events(parsed, empties, good, {n: i for i, n in enumerate(names)}, table.line_of)
+        problems += _check_events(parsed, empties, good, {n: i for i, n in enumerate(names)},
+                                  lambda row: f"line {table.line_of(row)}")
     if problems:
         row, _, name, reason = min(problems)
         raise _Fail(table.line_of(row), name, reason)
@@ -811,11 +830,14 @@ def _read(path: Path) -> Measurement:
     return Measurement(path=path, metadata=metadata, events=tuple(events), comments=tuple(comments))
 
 
-def read_measurement(path: str | os.PathLike) -> Measurement:
-    """Read a measurement CSV (plain or gzip) into a :class:`Measurement`.
+def read_measurement(path: str | os.PathLike, channels=None) -> Measurement:
+    """Read a measurement CSV (plain or gzip) or an MDF4 file into a :class:`Measurement`.
 
     Args:
-        path: the file; gzip content is detected by its magic bytes.
+        path: the file; gzip and MDF content are detected by their magic bytes.
+        channels: for MDF files, the channel map (text ``"u_coil_V=CH1,..."`` or
+            ``{column: ChannelRef}``, see :mod:`.mdf`); a CSV names its columns
+            itself and ignores it.
 
     Returns:
         The whole measurement; events in file order.
@@ -827,6 +849,10 @@ def read_measurement(path: str | os.PathLike) -> Measurement:
         OSError: the file cannot be read at all.
     """
     path = Path(path)
+    from . import mdf  # here: mdf builds on this module's rules
+
+    if mdf.is_mdf(path):
+        return mdf.read_mdf(path, channels)
     try:
         return _read(path)
     except _Fail as fail:

@@ -61,6 +61,7 @@ class IdentifyOptions:
     progress: bool = True
     max_se: float = MAX_SE
     holdout_every: int = 3
+    channels: Mapping[str, object] | None = None  # MDF channel map (see identify.mdf)
 
 
 @dataclass
@@ -167,12 +168,13 @@ class IdentifyError(ValueError):
     """Input the loop cannot work with (one-line message)."""
 
 
-def load_setups(paths: Sequence[str | Path], t_ref_C: float) -> tuple[list[EventSetup], list[str]]:
+def load_setups(paths: Sequence[str | Path], t_ref_C: float,
+                channels: Mapping[str, object] | None = None) -> tuple[list[EventSetup], list[str]]:
     """Read measurement files and prepare their events (raises MeasurementFormatError / EventError)."""
     setups: list[EventSetup] = []
     notes: list[str] = []
     for path in paths:
-        m: Measurement = read_measurement(path)
+        m: Measurement = read_measurement(path, channels)
         name = Path(path).name
         for ev in m.events:
             s = setup_event(ev, name, t_ref_C)
@@ -283,11 +285,11 @@ def identify(files: Sequence[str | Path], validate: Sequence[str | Path] = (),
     opts = options
     space = make_space(opts.preset, opts.prior, opts.free)
     t_ref = space.base.coil.t_ref_C
-    setups, notes = load_setups(files, t_ref)
+    setups, notes = load_setups(files, t_ref, opts.channels)
     if not setups:
         raise IdentifyError("no events in the input files")
     if validate:
-        val_setups, vnotes = load_setups(validate, t_ref)
+        val_setups, vnotes = load_setups(validate, t_ref, opts.channels)
         notes += [n for n in vnotes if n not in notes]
         train_setups = setups
         train_masks = [np.ones(s.t_s.size, bool) for s in train_setups]
