@@ -12,7 +12,7 @@ from bench_tool.cli import main
 from bench_tool.client import find_dbc
 from bench_tool.recording import RecordingError, decode_frames, read_frames, record, replay
 
-FORMATS = [".asc", ".blf", ".csv", ".log", ".trc"]
+FORMATS = [".asc", ".blf", ".csv", ".log", ".trc", ".mf4"]
 
 
 @pytest.fixture(scope="module")

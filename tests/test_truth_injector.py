@@ -219,3 +219,35 @@ def test_invalid_parameters_name_the_field():
         TruthInjector().with_effect("magic", 1.0)
     assert set(EFFECT_KNOBS) >= {"eddy_current", "stop_adhesion", "hysteresis", "elastic_pole_stop"}
     assert math.isfinite(TruthInjector().coil.resistance_ohm(20.0))
+
+
+def test_hysteresis_dissipates_and_more_with_a_wider_loop(drawn):
+    """Over a whole event (flux back near zero) the energy not accounted for is the hysteresis loss: >= 0."""
+    spec = EventSpec(t_inj_s=3.0e-3, t_after_s=6e-3)
+    losses = []
+    for h_c in (0.0, 200.0, 800.0):
+        inj = drawn.with_effect("hysteresis", h_c)
+        tr = simulate(inj, spec)
+        model = event_model(inj, spec)
+        e = tr.energy_J
+        stored = model.stored_energy(tr.phi_Wb[-1], tr.x_m[-1])
+        losses.append(e["in"][-1] - e["copper"][-1] - e["eddy"][-1] - e["mech"][-1] - stored)
+    scale = float(np.max(np.abs(simulate(drawn, spec).energy_J["in"])))
+    assert abs(losses[0]) < 1e-4 * scale
+    assert 0.0 < losses[1] < losses[2]
+
+
+def test_power_stage_clamp_and_sense_current():
+    inj = draw_injector(seed=2, sense_stage=True).injector
+    ps = inj.power_stage
+    spec = EventSpec(t_inj_s=3.0e-3, t_after_s=6e-3, temp_C=35.0)
+    tr = simulate(inj, spec)
+    assert np.all(np.abs(tr.u_coil_V) <= ps.u_clamp_V * (1 + 1e-12))
+    off = tr.t_s >= spec.t_inj_s
+    assert tr.u_coil_V[off].min() == pytest.approx(-ps.u_clamp_V)  # the clamp takes the current down
+    # Long after closing, the sense stage drives u_sense through r_sense and the coil.
+    i_sense = ps.u_sense_V / (ps.r_sense_ohm + inj.coil.resistance_ohm(35.0))
+    assert tr.i_A[-1] == pytest.approx(i_sense, rel=1e-3)
+    assert set(np.unique(tr.drive)) == {1, 2}
+    plain = simulate(draw_injector(seed=2, sense_stage=False).injector, spec)
+    assert set(np.unique(plain.drive)) == {0, 1} and abs(plain.i_A[-1]) < 1e-4

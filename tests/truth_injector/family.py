@@ -31,7 +31,8 @@ stage on if fitted) does not reach the seat within 3 ms after switch-off.
 Events (:func:`draw_events`): supply 11-14 V, coil temperature 20-90 degC, gas
 5-10 bar, main pulse = the injector's own opening time at that point + 1-2.5
 ms; every second event has brake pulses placed relative to the opening and
-closing times; every event is checked to open and close within its record
+closing times; the edges fall on the 100 kHz sample grid (``grid_hz``); every
+event is checked to open and close within its record
 (the brakes are redrawn, then dropped, if not).
 """
 
@@ -157,8 +158,27 @@ def _brakes(rng: np.random.Generator, t_open: float, t_close: float, t_inj: floa
             "t_p_close_s": _u(rng, 0.2, 0.7) * t_close, "t_b_close_s": _u(rng, 0.03e-3, 0.1e-3)}
 
 
-def draw_events(inj: TruthInjector, n_events: int = 12, seed: int = 0) -> list[EventSpec]:
-    """Operating points and drive patterns of ``n_events`` events that all open and close."""
+def _on_grid(spec: EventSpec, rate_hz: float | None) -> EventSpec:
+    """Edge times rounded to the sample grid (widths to at least one sample)."""
+    if rate_hz is None:
+        return spec
+    dt = 1.0 / rate_hz
+
+    def q(t: float, least: int = 0) -> float:
+        return max(round(t * rate_hz), least) * dt
+
+    return replace(spec, t_inj_s=q(spec.t_inj_s, 1), t_after_s=q(spec.t_after_s, 1),
+                   t_p_open_s=q(spec.t_p_open_s), t_b_open_s=q(spec.t_b_open_s, int(spec.t_b_open_s > 0)),
+                   t_p_close_s=q(spec.t_p_close_s), t_b_close_s=q(spec.t_b_close_s, int(spec.t_b_close_s > 0)))
+
+
+def draw_events(inj: TruthInjector, n_events: int = 12, seed: int = 0,
+                grid_hz: float | None = 100e3) -> list[EventSpec]:
+    """Operating points and drive patterns of ``n_events`` events that all open and close.
+
+    :param grid_hz: drive edges fall on this sample grid (the bench clocks the
+        driver and the recorder alike); None leaves them anywhere.
+    """
     rng = np.random.default_rng(seed)
     specs = []
     for k in range(n_events):
@@ -166,12 +186,13 @@ def draw_events(inj: TruthInjector, n_events: int = 12, seed: int = 0) -> list[E
                  "p_gas_bar": _u(rng, *P_RANGE_BAR)}
         probe = simulate(inj, EventSpec(t_inj_s=6e-3, t_after_s=T_AFTER_S, **point))
         t_inj = probe.t_open_s + _u(rng, 1.0e-3, 2.5e-3)
-        plain = EventSpec(t_inj_s=t_inj, t_after_s=T_AFTER_S, **point)
+        plain = _on_grid(EventSpec(t_inj_s=t_inj, t_after_s=T_AFTER_S, **point), grid_hz)
         spec = plain
         if k % 2 == 1:
             t_close = probe.t_closed_s - 6e-3
             for _ in range(10):
-                candidate = replace(plain, **_brakes(rng, probe.t_open_s, t_close, t_inj))
+                brakes = _brakes(rng, probe.t_open_s, t_close, plain.t_inj_s)
+                candidate = _on_grid(replace(plain, **brakes), grid_hz)
                 if opens_and_closes(simulate(inj, candidate)):
                     spec = candidate
                     break

@@ -138,7 +138,11 @@ class _Event:
         self.gas_c = fx.gas_lift_fraction
         self.f_adh, self.adh_range = fx.adhesion_N, fx.adhesion_range_m
         self.k_stop = fx.pole_stop_k_N_per_m
-        self.d_stop = 2.0 * fx.pole_stop_zeta * math.sqrt(self.k_stop * mech.mass_kg)
+        zeta = fx.pole_stop_zeta
+        if zeta is None:  # the damping ratio whose free contact rebounds with e_pole
+            log_e = math.log(max(mech.e_pole, 1e-6))
+            zeta = -log_e / math.sqrt(math.pi ** 2 + log_e ** 2)
+        self.d_stop = 2.0 * zeta * math.sqrt(self.k_stop * mech.mass_kg)
         self.u_clamp = ps.u_clamp_V
         self.sources = {1: (spec.u_supply_V, ps.r_switch_ohm), 0: (0.0, ps.r_off_ohm),
                         2: (ps.u_sense_V, ps.r_sense_ohm)}

@@ -157,7 +157,8 @@ class Effects:
       x) / adhesion_range_m)`` toward the pole (residual magnetism, squeeze
       film).
     - ``gas_lift_fraction``: the gas force falls with lift, ``k_gas p (1 -
-      c x / stroke)`` (the pressure across the seat drops as it opens).
+      c x / stroke)`` (the pressure across the seat drops as it opens; above
+      1 the flow force pulls the open needle toward the pole).
     - ``hysteresis_A_per_m``: rate-independent hysteresis: a play operator of
       width ``hysteresis_play_T`` on B adds ``H_c (B - play) / width`` to H.
     - ``leakage_fraction``: a linear leakage path across the working gap
@@ -165,7 +166,9 @@ class Effects:
       does not pull the needle.
     - ``pole_stop_k_N_per_m`` (outside the fitted library): an elastic pole
       stop, a spring-damper contact instead of an instant impact; 0 = rigid.
-      ``pole_stop_zeta`` is the contact damping ratio.
+      ``pole_stop_zeta`` is the contact damping ratio; None takes the one whose
+      free contact gives the injector's own ``e_pole``, so that a stiff
+      elastic stop tends to the rigid law and the knob is the compliance alone.
     """
 
     eddy_conductance_S: float = 0.0
@@ -176,13 +179,14 @@ class Effects:
     hysteresis_play_T: float = 0.1
     leakage_fraction: float = 0.0
     pole_stop_k_N_per_m: float = 0.0
-    pole_stop_zeta: float = 0.25
+    pole_stop_zeta: float | None = None
 
     def __post_init__(self) -> None:
-        _non_negative("effects", **{f.name: getattr(self, f.name) for f in fields(self)})
+        _non_negative("effects", **{f.name: getattr(self, f.name) for f in fields(self)
+                                    if getattr(self, f.name) is not None})
         _positive("effects", adhesion_range_m=self.adhesion_range_m, hysteresis_play_T=self.hysteresis_play_T)
-        if self.gas_lift_fraction >= 1.0:
-            raise ValueError(f"effects.gas_lift_fraction = {self.gas_lift_fraction!r} must be < 1")
+        if self.gas_lift_fraction >= 2.0:
+            raise ValueError(f"effects.gas_lift_fraction = {self.gas_lift_fraction!r} must be < 2")
 
     def active(self) -> tuple[str, ...]:
         """Names of the effects that are switched on."""

@@ -23,10 +23,10 @@ from .parameters import EFFECT_KNOBS, EventSpec, TruthInjector
 KNOB_RANGES: dict[str, tuple[float, float]] = {
     "eddy_current": (0.1, 3e4),
     "stop_adhesion": (0.01, 100.0),
-    "lift_dependent_gas_force": (1e-4, 0.95),
+    "lift_dependent_gas_force": (1e-4, 1.9),
     "hysteresis": (0.1, 3e4),
     "flux_leakage": (1e-3, 5.0),
-    "elastic_pole_stop": (1e10, 1e4),
+    "elastic_pole_stop": (3e8, 1e4),
 }
 
 
