@@ -251,3 +251,15 @@ def test_power_stage_clamp_and_sense_current():
     assert set(np.unique(tr.drive)) == {1, 2}
     plain = simulate(draw_injector(seed=2, sense_stage=False).injector, spec)
     assert set(np.unique(plain.drive)) == {0, 1} and abs(plain.i_A[-1]) < 1e-4
+
+
+def test_command_line_writes_a_case(tmp_path):
+    from truth_injector.__main__ import main
+
+    out = tmp_path / "case.csv"
+    assert main(["--out", str(out), "--seed", "3", "--events", "2", "--effect", "stop_adhesion", "--knob", "2.0",
+                 "--no-lift"]) == 0
+    m = read_measurement(out)
+    assert len(m) == 2 and "lift_m" not in m.columns
+    inj, record = read_truth(out)
+    assert record["effects"] == {"stop_adhesion": 2.0} and inj.effects.adhesion_N == 2.0

@@ -28,6 +28,14 @@ repository's ``tests`` folder on ``sys.path`` first)::
     # an effect at a strength of 10 noise levels (RMS of the change over all samples)
     value = knob_for_noise_levels(draw.injector, specs, "stop_adhesion", 10.0)
 
+From a shell: ``cd tests && python -m truth_injector --out case.csv --seed 3
+--effect eddy_current --levels 10 [--no-lift] [--commanded-u]``.
+
+Drive edges fall on the 100 kHz sample grid (``draw_events(grid_hz=...)``;
+None puts them anywhere). Files "without u_coil" carry the commanded voltage
+in ``u_coil_V`` (the format requires the column) and the metadata
+``u_coil_recorded: false``; ``lift_recorded`` says the same for the lift.
+
 Effects (name -> knob of :class:`Effects`, see :data:`EFFECT_KNOBS`):
 ``eddy_current`` (shorted secondary, S), ``stop_adhesion`` (N at the pole),
 ``lift_dependent_gas_force`` (fraction lost at full lift), ``hysteresis``
