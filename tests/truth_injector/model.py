@@ -276,8 +276,8 @@ def simulate(inj: TruthInjector, spec: EventSpec, sample_rate_hz: float = 100e3,
     if t_sample_s is None:
         t_sample_s = np.arange(int(math.floor(t_end * sample_rate_hz + 1e-9)) + 1) / sample_rate_hz
     t_sample_s = np.asarray(t_sample_s, dtype=float)
-    edges = ev_edges = spec.edges(inj.power_stage.sense_stage)
-    bounds = [t for t, _ in ev_edges[1:]] + [t_end]
+    edges = spec.edges(inj.power_stage.sense_stage)
+    bounds = [t for t, _ in edges[1:]] + [t_end]
     y = np.zeros(N_STATE)
     mode = "seat"
     pieces: list[tuple[float, float, int, object]] = []
@@ -343,8 +343,8 @@ def _sample(ev: _Event, pieces, t_s: np.ndarray, impacts, marks) -> TruthTrace:
         i[j], u[j], _ = ev.electrical(int(drive[j]), theta)
     energy = {"in": ys[E_IN], "copper": ys[E_R], "eddy": ys[E_EDDY], "mech": ys[E_MECH]}
     return TruthTrace(t_s=t_s, i_A=i, u_coil_V=u, x_m=ys[X], v_m_s=ys[V], phi_Wb=ys[PHI], drive=drive,
-                      energy_J=energy, spec=ev.spec, impacts=impacts, t_open_s=marks["open"], t_closed_s=marks["closed"],
-                      t_leave_seat_s=marks["leave"], n_pieces=len(pieces))
+                      energy_J=energy, spec=ev.spec, impacts=impacts, t_open_s=marks["open"],
+                      t_closed_s=marks["closed"], t_leave_seat_s=marks["leave"], n_pieces=len(pieces))
 
 
 def event_model(inj: TruthInjector, spec: EventSpec) -> _Event:
