@@ -428,6 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     else:
         add_identify_subcommands(sub)
+    from .fleet_cli import add_fleet_subcommand
+    add_fleet_subcommand(sub)
     return ap
 
 

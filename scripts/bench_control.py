@@ -54,10 +54,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ecu_emulator.controller.calibration import SearchSpace, ripple_quadrature, search
+from ecu_emulator.controller.calibration import SearchSpace
 from ecu_emulator.ecu import Ecu, EcuConfig, ThermalModel
 from ecu_emulator.ecu_types import ControlMode, CycleReport, OperatingPointCommand
 from ecu_emulator.plant import OperatingPoint
+from ecu_emulator.studies.metrics import Best, best_achievable, cycles_until
 
 STOPS = ("opening", "closing")
 DEFAULT_OP = OperatingPoint()
@@ -103,15 +104,6 @@ def phases(quick: bool) -> list[Phase]:
     ]
 
 
-@dataclass
-class Best:
-    """Offline references of one cylinder at one operating point."""
-
-    w_best: dict[str, float]
-    w_no_brake: dict[str, float]
-    y_best_us: dict[str, tuple[float, float]]
-
-
 def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace) -> dict[int, list[Best]]:
     """Per cylinder (1-based): Best at each of the phase's temperatures.
 
@@ -121,18 +113,11 @@ def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace) -> dict[int, 
     best it can achieve is the minimum of the expected energy. (The
     ripple-free minimum sits on the knife edge of a cliff that a 0.5 %
     ripple moves by about 5 us; no fixed pattern achieves it on average.)"""
-    ripple = ripple_quadrature(ecu.config.gas_ripple_rel)
     out: dict[int, list[Best]] = {}
     for c in range(1, ecu.n_cylinders + 1):
-        refs = []
-        for temp in phase.best_temps_C:
-            op = OperatingPoint(phase.u_V, phase.p_bar, temp)
-            ro, rc = search([ecu.plants[c - 1]], op, ecu.drive_pattern(_no_brake()), space,
-                            relative=False, robust=False, ripple=ripple)
-            refs.append(Best({"opening": ro.w, "closing": rc.w},
-                             {"opening": ro.w_no_brake, "closing": rc.w_no_brake},
-                             {"opening": (ro.t_p_s * 1e6, ro.t_b_s * 1e6),
-                              "closing": (rc.t_p_s * 1e6, rc.t_b_s * 1e6)}))
+        refs = [best_achievable(ecu.plants[c - 1], OperatingPoint(phase.u_V, phase.p_bar, temp),
+                                ecu.drive_pattern(_no_brake()), space, ecu.config.gas_ripple_rel)
+                for temp in phase.best_temps_C]
         out[c] = refs
     return out
 
@@ -180,16 +165,6 @@ def run_sequence(ecu: Ecu, seq: list[Phase], log: bool = True) -> dict[str, Reco
     return out
 
 
-def _cycles_until(w: np.ndarray, thr: np.ndarray, starts: list[int]) -> list[int | None]:
-    """Per start index: 1-based count of measurements from the start until
-    w <= thr (None: never within the phase)."""
-    out = []
-    for s in starts:
-        idx = np.nonzero(w[s:] <= thr[s:])[0]
-        out.append(int(idx[0]) + 1 if idx.size else None)
-    return out
-
-
 def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Best]]) -> dict:
     """Per-channel and per-scenario numbers of one counted phase."""
     n = len(rec.reports)
@@ -213,9 +188,9 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                           if any(d.startswith(tag) for d in r.decisions)] or [0]
             else:
                 starts = [0]
-            cyc = _cycles_until(w, 1.1 * w_best, starts)
-            cyc_90 = _cycles_until(w, thr, starts)
-            cyc_2x = _cycles_until(w, 2.0 * w_best, starts)
+            cyc = cycles_until(w, 1.1 * w_best, starts)
+            cyc_90 = cycles_until(w, thr, starts)
+            cyc_2x = cycles_until(w, 2.0 * w_best, starts)
             last = rows[-5:]
             v_imp = float(np.median([getattr(cr, f"impact_velocity_{key}_m_s") for cr in last]))
             reb = float(np.median([getattr(cr, f"rebound_{key}_m") for cr in last]))

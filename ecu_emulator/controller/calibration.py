@@ -319,53 +319,103 @@ def search(ensemble: list[InjectorParameters], op: OperatingPoint,
             StopResult(float(pc[0]), float(pc[1]), w_c, w0_c))
 
 
-def calibrate(grid: LUTGrid = DEFAULT_GRID, params: InjectorParameters | None = None,
-              pattern: DrivePattern = DrivePattern(), space: SearchSpace = SearchSpace(),
-              preload_rel: float = 0.05, useful_cut: float = 0.2,
-              verbose: bool = True, effects: Sequence[Effect] = (),
-              robust: bool = False) -> BaseTable:
-    """The base-value table: :func:`search` (relative to the motion onsets)
-    at every node of ``grid``, plus the nominal onsets there. Nodes where
-    the valve does not open in time, or where the best opening brake
-    keeps more than ``useful_cut`` of the no-brake energy, are extrapolated
-    along the temperature axis (:func:`_fill_infeasible`). ``effects``: the
-    plant effects of the model the table is calibrated on; ``robust``: see
-    the module docstring (step 4)."""
+@dataclass(frozen=True)
+class NodeTask:
+    """One grid node of :func:`calibrate` as a self-contained task (what a
+    study engine ships to a worker): the node's index and operating point,
+    the injector and its preload ensemble, and the search settings."""
+
+    index: tuple[int, int, int]
+    op: OperatingPoint
+    params: InjectorParameters
+    ensemble: tuple[InjectorParameters, ...]
+    pattern: DrivePattern
+    space: SearchSpace
+    effects: tuple[Effect, ...]
+    robust: bool
+    useful_cut: float
+
+
+@dataclass(frozen=True)
+class NodeResult:
+    """The search result of one node: the opening and closing optimum, the
+    nominal injector's motion onsets there [s] (0 where not seen) and
+    whether the node is feasible (see :func:`calibrate`)."""
+
+    index: tuple[int, int, int]
+    op: OperatingPoint
+    opening: StopResult
+    closing: StopResult
+    lift_off_s: float
+    release_s: float
+    feasible: bool
+
+
+def calibration_tasks(grid: LUTGrid = DEFAULT_GRID, params: InjectorParameters | None = None,
+                      pattern: DrivePattern = DrivePattern(), space: SearchSpace = SearchSpace(),
+                      preload_rel: float = 0.05, useful_cut: float = 0.2,
+                      effects: Sequence[Effect] = (), robust: bool = False) -> list[NodeTask]:
+    """One :class:`NodeTask` per node of ``grid``, in C order of the axes
+    (supply, pressure, temperature)."""
     params = params or default_injector()
-    ensemble = preload_ensemble(params, preload_rel)
+    ensemble = tuple(preload_ensemble(params, preload_rel))
     U, P, T = grid.axes
+    return [NodeTask((i, j, k), OperatingPoint(float(u), float(p), float(temp)), params, ensemble,
+                     pattern, space, tuple(effects), robust, useful_cut)
+            for i, u in enumerate(U) for j, p in enumerate(P) for k, temp in enumerate(T)]
+
+
+def calibrate_node(task: NodeTask) -> NodeResult:
+    """The search at one node (a pure function of ``task``)."""
+    op = task.op
+    nb = no_brake([task.params], [op], task.pattern, task.effects)[0]
+    ro, rc = search(list(task.ensemble), op, task.pattern, task.space, effects=task.effects,
+                    robust=task.robust)
+    # A needle that does not reach the pole before the energy window's
+    # deadline even without a brake has no meaningful optimum (W ~ 0.1
+    # whatever the brake); nor has a node where the valve barely opens and
+    # no opening brake cuts W by more than ``useful_cut`` (10 V, hot coil,
+    # high pressure: the search then returns an arbitrary short brake, e.g.
+    # t_b = 0-60 us, and interpolation drags the neighbouring operating
+    # points' values toward it).
+    feasible = (math.isfinite(nb.lift_off_s) and math.isfinite(nb.release_s) and
+                nb.w_open < 0.05 and ro.w < task.useful_cut * ro.w_no_brake)
+    return NodeResult(task.index, op, ro, rc,
+                      nb.lift_off_s if math.isfinite(nb.lift_off_s) else 0.0,
+                      nb.release_s if math.isfinite(nb.release_s) else 0.0, bool(feasible))
+
+
+def describe_node(r: NodeResult) -> str:
+    """One line of a node's result (the calibration log)."""
+    op, ro, rc = r.op, r.opening, r.closing
+    return (f"  {op.u_supply_V:5.1f} V {op.p_gas_bar:5.2f} bar {op.coil_temp_C:6.1f} C: open onset+"
+            f"{ro.t_p_s * 1e6:4.0f} t_b {ro.t_b_s * 1e6:4.0f} us W {ro.w:.1e}"
+            f" (no brake {ro.w_no_brake:.1e}) | close onset+{rc.t_p_s * 1e6:4.0f}"
+            f" t_b {rc.t_b_s * 1e6:4.0f} us W {rc.w:.1e} (no brake {rc.w_no_brake:.1e})")
+
+
+def assemble_table(grid: LUTGrid, results: Sequence[NodeResult],
+                   params: InjectorParameters | None = None,
+                   pattern: DrivePattern = DrivePattern(), space: SearchSpace = SearchSpace(),
+                   preload_rel: float = 0.05, verbose: bool = True,
+                   effects: Sequence[Effect] = ()) -> BaseTable:
+    """The base-value table from every node's :class:`NodeResult` (any
+    order), infeasible nodes extrapolated (:func:`_fill_infeasible`)."""
+    params = params or default_injector()
     values = np.zeros(grid.shape + (2, 2))
     onsets = np.zeros(grid.shape + (2, 2))
     feasible = np.ones(grid.shape, bool)
-    t0 = time.perf_counter()
-    for i, u in enumerate(U):
-        for j, p in enumerate(P):
-            for k, temp in enumerate(T):
-                op = OperatingPoint(float(u), float(p), float(temp))
-                nb = no_brake([params], [op], pattern, effects)[0]
-                ro, rc = search(ensemble, op, pattern, space, effects=effects, robust=robust)
-                values[i, j, k, 0] = (ro.t_p_s, ro.t_b_s)
-                values[i, j, k, 1] = (rc.t_p_s, rc.t_b_s)
-                onsets[i, j, k, 0, 0] = nb.lift_off_s if math.isfinite(nb.lift_off_s) else 0.0
-                onsets[i, j, k, 1, 0] = nb.release_s if math.isfinite(nb.release_s) else 0.0
-                # A needle that does not reach the pole before the energy
-                # window's deadline even without a brake has no meaningful
-                # optimum (W ~ 0.1 whatever the brake); nor has a node where
-                # the valve barely opens and no opening brake cuts W by
-                # more than ``useful_cut`` (10 V, hot coil, high pressure:
-                # the search then returns an arbitrary short brake, e.g.
-                # t_b = 0-60 us, and interpolation drags the neighbouring
-                # operating points' values toward it).
-                feasible[i, j, k] = (math.isfinite(nb.lift_off_s) and
-                                     math.isfinite(nb.release_s) and nb.w_open < 0.05 and
-                                     ro.w < useful_cut * ro.w_no_brake)
-                if verbose:
-                    print(f"  {u:5.1f} V {p:5.2f} bar {temp:6.1f} C: open onset+"
-                          f"{ro.t_p_s * 1e6:4.0f} t_b {ro.t_b_s * 1e6:4.0f} us W {ro.w:.1e}"
-                          f" (no brake {ro.w_no_brake:.1e}) | close onset+{rc.t_p_s * 1e6:4.0f}"
-                          f" t_b {rc.t_b_s * 1e6:4.0f} us W {rc.w:.1e} (no brake "
-                          f"{rc.w_no_brake:.1e})  [{time.perf_counter() - t0:5.1f} s]", flush=True)
-    n_fill = _fill_infeasible(values, onsets, feasible, T)
+    seen = np.zeros(grid.shape, bool)
+    for r in results:
+        values[r.index + (0,)] = (r.opening.t_p_s, r.opening.t_b_s)
+        values[r.index + (1,)] = (r.closing.t_p_s, r.closing.t_b_s)
+        onsets[r.index + (0, 0)] = r.lift_off_s
+        onsets[r.index + (1, 0)] = r.release_s
+        feasible[r.index] = r.feasible
+        seen[r.index] = True
+    if not seen.all():
+        raise ValueError(f"assemble_table: {int((~seen).sum())} node(s) of the grid have no result")
+    n_fill = _fill_infeasible(values, onsets, feasible, grid.axes[2])
     if verbose and n_fill:
         print(f"  {n_fill} node(s) where the valve does not open in time or no brake helps: "
               "extrapolated along the temperature axis from the feasible nodes below")
@@ -381,6 +431,32 @@ def calibrate(grid: LUTGrid = DEFAULT_GRID, params: InjectorParameters | None = 
                                  "of default_injector without brake pulses (t_p fields; "
                                  "lift-off after switch-on, release after switch-off)",
                                  plant_hash=h, learning_rate=1.0, max_deviation_s=None))
+
+
+def calibrate(grid: LUTGrid = DEFAULT_GRID, params: InjectorParameters | None = None,
+              pattern: DrivePattern = DrivePattern(), space: SearchSpace = SearchSpace(),
+              preload_rel: float = 0.05, useful_cut: float = 0.2,
+              verbose: bool = True, effects: Sequence[Effect] = (),
+              robust: bool = False) -> BaseTable:
+    """The base-value table: :func:`search` (relative to the motion onsets)
+    at every node of ``grid``, plus the nominal onsets there, serially in
+    this process (:func:`calibrate_node` per node, :func:`assemble_table`;
+    a study engine runs the same nodes elsewhere). Nodes where the valve
+    does not open in time, or where the best opening brake keeps more than
+    ``useful_cut`` of the no-brake energy, are extrapolated along the
+    temperature axis (:func:`_fill_infeasible`). ``effects``: the plant
+    effects of the model the table is calibrated on; ``robust``: see the
+    module docstring (step 4)."""
+    params = params or default_injector()
+    tasks = calibration_tasks(grid, params, pattern, space, preload_rel, useful_cut, effects,
+                              robust)
+    t0 = time.perf_counter()
+    results = []
+    for task in tasks:
+        results.append(calibrate_node(task))
+        if verbose:
+            print(f"{describe_node(results[-1])}  [{time.perf_counter() - t0:5.1f} s]", flush=True)
+    return assemble_table(grid, results, params, pattern, space, preload_rel, verbose, effects)
 
 
 def _fill_infeasible(values: np.ndarray, onsets: np.ndarray, feasible: np.ndarray,

@@ -1,0 +1,274 @@
+"""The study engine: many independent, seeded tasks on dask.distributed.
+
+Specification:
+
+* A study is one pure, module-level function applied to a list of task
+  arguments (picklable values); the result of task ``i`` depends on its
+  argument only. Randomness comes from :func:`task_seed` (the study seed and
+  the task index as a NumPy ``SeedSequence`` spawn key), never from a global
+  generator, so a result does not depend on which worker ran it, how many
+  there were, or in which order tasks finished.
+* :func:`run_study` runs the tasks and returns a :class:`StudyResult` whose
+  outcomes are sorted by task index (one :class:`TaskOutcome` per task that
+  finished or failed).
+* Where they run (:class:`EngineConfig`): ``workers=0`` in this process, one
+  after the other (the serial reference path, no Dask); otherwise on a
+  ``dask.distributed`` cluster: a ``LocalCluster`` started here (processes,
+  one thread each, scheduler and workers bound to 127.0.0.1, no dashboard,
+  ``NUMBA_NUM_THREADS=1`` in every worker so ``W`` workers use ``W`` cores),
+  or a running scheduler given by address (``tcp://host:8786``, a cluster
+  started with ``dask scheduler`` / ``dask worker`` or any deployment Dask
+  supports).
+* Faults: a worker lost mid-run (killed, crashed) -> the scheduler runs its
+  tasks on the remaining workers (``distributed.scheduler.allowed-failures``,
+  3 by default: a task whose workers die more often than that fails with
+  ``KilledWorker`` and is reported like any failed task); a task that raises
+  -> its outcome carries ``error`` ("ExceptionType: message") and the other
+  tasks go on; Ctrl-C (KeyboardInterrupt) -> the remaining tasks are
+  cancelled and the result holds what finished, with ``complete=False``.
+* A rich progress bar (tasks done / total, elapsed, ETA) on stderr while it
+  runs, when ``progress`` is set.
+* Errors a user can cause (a scheduler that does not answer, a bad address)
+  raise :class:`EngineError` with one clear message.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+__all__ = ["EngineConfig", "EngineError", "StudyResult", "TaskOutcome", "engine_name",
+           "describe_failures", "open_client", "run_study", "task_seed", "task_rng"]
+
+#: Environment of every worker the engine starts: one numba thread, so that
+#: W single-threaded workers share W cores instead of each spawning its own
+#: pool (the plant's batch kernel is a numba prange).
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "OPENBLAS_NUM_THREADS": "1"}
+
+
+class EngineError(RuntimeError):
+    """A study that cannot start (no scheduler, bad address); one-line message."""
+
+
+def task_seed(study_seed: int, index: int) -> np.random.SeedSequence:
+    """The seed sequence of task ``index`` of the study seeded ``study_seed``:
+    the study's sequence with spawn key ``(index,)``, the same as the
+    ``index``-th child of ``SeedSequence(study_seed).spawn`` (independent
+    streams, whatever the number of tasks)."""
+    if study_seed < 0 or index < 0:
+        raise ValueError("study seed and task index must be >= 0")
+    return np.random.SeedSequence(int(study_seed), spawn_key=(int(index),))
+
+
+def task_rng(study_seed: int, index: int) -> np.random.Generator:
+    """A generator on :func:`task_seed`."""
+    return np.random.default_rng(task_seed(study_seed, index))
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """Where a study runs.
+
+    ``scheduler``: address of a running scheduler (``tcp://host:8786``);
+    None = a LocalCluster started here with ``workers`` worker processes
+    (None = one per core, ``os.cpu_count()``); ``workers=0`` without a
+    scheduler = serially in this process. ``connect_timeout_s``: how long to
+    wait for a scheduler. ``progress``: show the progress bar.
+    """
+
+    scheduler: str | None = None
+    workers: int | None = None
+    connect_timeout_s: float = 10.0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.workers is not None and self.workers < 0:
+            raise ValueError("workers must be >= 0")
+        if self.scheduler is not None and self.workers == 0:
+            raise ValueError("workers=0 (serial) and a scheduler exclude each other")
+
+    @property
+    def serial(self) -> bool:
+        return self.scheduler is None and self.workers == 0
+
+    def n_local_workers(self) -> int:
+        """Worker processes of the LocalCluster (without a scheduler)."""
+        return self.workers if self.workers else max(1, os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
+class TaskOutcome:
+    """One task: its index, its value (None when it failed) and the error
+    ("ExceptionType: message", None when it succeeded)."""
+
+    index: int
+    value: Any = None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+@dataclass
+class StudyResult:
+    """Outcomes sorted by task index; ``complete`` is False after Ctrl-C
+    (the missing tasks were cancelled); ``engine`` names what ran them."""
+
+    n_tasks: int
+    outcomes: list[TaskOutcome] = field(default_factory=list)
+    complete: bool = True
+    engine: str = ""
+    wall_s: float = 0.0
+
+    @property
+    def failures(self) -> list[TaskOutcome]:
+        return [o for o in self.outcomes if not o.ok]
+
+    @property
+    def ok(self) -> bool:
+        """Complete and no task failed."""
+        return self.complete and not self.failures
+
+    def values(self) -> list[Any]:
+        """Values of the successful tasks, by index."""
+        return [o.value for o in self.outcomes if o.ok]
+
+
+def engine_name() -> str:
+    """``"dask.distributed <version>"``."""
+    import distributed
+    return f"dask.distributed {distributed.__version__}"
+
+
+@contextlib.contextmanager
+def open_client(config: EngineConfig) -> Iterator[Any]:
+    """A ``distributed.Client`` for ``config`` (not for the serial path):
+    connected to ``config.scheduler``, or to a LocalCluster started here and
+    closed on exit. EngineError when the scheduler cannot be reached."""
+    from distributed import Client, LocalCluster
+    if config.scheduler is not None:
+        try:
+            client = Client(config.scheduler, timeout=config.connect_timeout_s)
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            raise EngineError(f"cannot connect to the Dask scheduler at {config.scheduler}: "
+                              f"{type(exc).__name__}: {exc}".rstrip(": ")) from None
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    cluster = LocalCluster(n_workers=config.n_local_workers(), threads_per_worker=1,
+                           processes=True, host="127.0.0.1", dashboard_address=None,
+                           worker_dashboard_address=None, env=dict(WORKER_ENV),
+                           silence_logs=logging.ERROR,
+                           # No dashboard; the scheduler's small HTTP server
+                           # (health, metrics) on a free port of 127.0.0.1
+                           # instead of 8787, which another cluster may hold.
+                           scheduler_kwargs={"dashboard": False,
+                                             "dashboard_address": "127.0.0.1:0"})
+    try:
+        with Client(cluster) as client:
+            yield client
+    finally:
+        cluster.close()
+
+
+def _error_text(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+def run_study(fn: Callable[[Any], Any], tasks: Sequence[Any], config: EngineConfig = EngineConfig(),
+              name: str = "task", client: Any = None) -> StudyResult:
+    """Run ``fn(tasks[i])`` for every ``i`` (see the module docstring).
+
+    :param fn: a pure module-level function (pickled by reference to workers).
+    :param tasks: one picklable argument per task.
+    :param config: where to run (ignored when ``client`` is given).
+    :param name: prefix of the task keys (``name-<index>``) and the progress label.
+    :param client: an open ``distributed.Client`` to use instead of ``config``.
+    :returns: outcomes sorted by index; on Ctrl-C ``complete=False``.
+    """
+    t0 = time.perf_counter()
+    if client is None and config.serial:
+        res = _run_serial(fn, tasks, name, config.progress)
+    elif client is not None:
+        res = _run_dask(fn, tasks, name, config.progress, client)
+    else:
+        with open_client(config) as c:
+            res = _run_dask(fn, tasks, name, config.progress, c)
+    res.outcomes.sort(key=lambda o: o.index)
+    res.wall_s = time.perf_counter() - t0
+    return res
+
+
+@contextlib.contextmanager
+def _progress(enabled: bool, total: int, label: str) -> Iterator[Callable[[], None]]:
+    """A rich progress bar on stderr; yields ``advance()``."""
+    if not enabled:
+        yield lambda: None
+        return
+    from rich.console import Console
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                  console=Console(stderr=True), transient=False) as bar:
+        tid = bar.add_task(label, total=total)
+        yield lambda: bar.advance(tid)
+
+
+def _run_serial(fn, tasks, name, progress) -> StudyResult:
+    res = StudyResult(len(tasks), engine="serial (this process)")
+    with _progress(progress, len(tasks), name) as advance:
+        try:
+            for i, arg in enumerate(tasks):
+                try:
+                    res.outcomes.append(TaskOutcome(i, fn(arg)))
+                except Exception as exc:   # a failed task is reported, the study goes on
+                    res.outcomes.append(TaskOutcome(i, error=_error_text(exc)))
+                advance()
+        except KeyboardInterrupt:
+            res.complete = False
+    return res
+
+
+def _run_dask(fn, tasks, name, progress, client) -> StudyResult:
+    from distributed import as_completed
+    n_workers = len(client.scheduler_info().get("workers", {}))
+    res = StudyResult(len(tasks), engine=f"{engine_name()} ({n_workers} workers at "
+                                         f"{client.scheduler.address})")
+    keys = [f"{name}-{i}" for i in range(len(tasks))]
+    index = {k: i for i, k in enumerate(keys)}
+    futures = [client.submit(fn, arg, key=k, pure=False) for k, arg in zip(keys, tasks)]
+    pending = set(futures)
+    with _progress(progress, len(tasks), name) as advance:
+        try:
+            for fut in as_completed(futures):
+                pending.discard(fut)
+                i = index[fut.key]
+                if fut.status == "finished":
+                    res.outcomes.append(TaskOutcome(i, fut.result()))
+                else:   # "error" (the task raised, or KilledWorker) or "cancelled"
+                    exc = fut.exception()
+                    res.outcomes.append(TaskOutcome(i, error=_error_text(exc) if exc else
+                                                    f"task {fut.status}"))
+                advance()
+        except KeyboardInterrupt:
+            res.complete = False
+            client.cancel(list(pending))
+    return res
+
+
+def describe_failures(result: StudyResult, label: Callable[[int], str] | None = None) -> list[str]:
+    """One line per failed task: ``"<label>: <error>"``."""
+    label = label or (lambda i: f"task {i}")
+    return [f"{label(o.index)}: {o.error}" for o in result.failures]
+
