@@ -3,7 +3,7 @@
 Usage::
 
     bench-tool fleet --injectors N [--scenario FILE.toml] [--cycles K] [--seed S]
-        [--scheduler ADDRESS] [--workers W] [--no-progress] --out DIR
+        [--scheduler ADDRESS] [--workers W] [--quick] [--no-progress] --out DIR
 
 Draws N injectors from the manufacturing scatter (injector i seeded from
 (S, i)), runs each as a one-cylinder ECU stepped directly (no CAN) through
@@ -78,6 +78,8 @@ def add_fleet_subcommand(subparsers) -> None:
     p.add_argument("--workers", type=_non_negative_int, default=None,
                    help="LocalCluster worker processes (default: one per core; 0 = serial "
                         "in this process)")
+    p.add_argument("--quick", action="store_true",
+                   help="a coarse W_best search (80/20 us) for smoke tests, not for numbers")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(handler=cmd_fleet)
@@ -104,7 +106,7 @@ def cmd_fleet(args: argparse.Namespace, console) -> int:
     from ecu_emulator.studies.engine import EngineConfig, EngineError, engine_name, run_study
     from ecu_emulator.studies.fleet import (FleetSpec, InjectorTask, default_steps, run_injector,
                                             summarize)
-    from ecu_emulator.studies.metrics import FLEET_SPACE
+    from ecu_emulator.studies.metrics import FLEET_SPACE, QUICK_SPACE
 
     from .scenario import ScenarioError
 
@@ -117,15 +119,17 @@ def cmd_fleet(args: argparse.Namespace, console) -> int:
     except OSError as exc:
         print(f"fleet: cannot create {args.out}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    space = QUICK_SPACE if args.quick else FLEET_SPACE
     if args.scenario is not None:
         try:
             steps = scenario_steps(args.scenario)
         except ScenarioError as exc:
             print(f"fleet: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
-        spec = FleetSpec(steps=steps, seed=args.seed, max_cycles_per_point=args.cycles)
+        spec = FleetSpec(steps=steps, seed=args.seed, max_cycles_per_point=args.cycles,
+                         space=space)
     else:
-        spec = FleetSpec(steps=default_steps(args.cycles or 30), seed=args.seed)
+        spec = FleetSpec(steps=default_steps(args.cycles or 30), seed=args.seed, space=space)
     engine = EngineConfig(scheduler=args.scheduler, workers=args.workers,
                           progress=not args.no_progress)
     tasks = [InjectorTask(i, spec) for i in range(args.injectors)]
@@ -141,11 +145,10 @@ def cmd_fleet(args: argparse.Namespace, console) -> int:
         "wall_s": res.wall_s, "seed": args.seed, "n_injectors": args.injectors,
         "scenario": str(args.scenario) if args.scenario else "default: 12 -> 13.5 -> 10 V",
         "cycles_per_point": args.cycles if args.scenario else (args.cycles or 30),
-        "w_best_search": {"coarse_us": FLEET_SPACE.coarse_s * 1e6,
-                          "fine_us": FLEET_SPACE.fine_s * 1e6,
-                          "fine_half_us": FLEET_SPACE.fine_half_s * 1e6,
-                          "refine_us": FLEET_SPACE.refine_s * 1e6,
-                          "refine_half_us": FLEET_SPACE.refine_half_s * 1e6,
+        "w_best_search": {"coarse_us": space.coarse_s * 1e6, "fine_us": space.fine_s * 1e6,
+                          "fine_half_us": space.fine_half_s * 1e6,
+                          "refine_us": space.refine_s * 1e6,
+                          "refine_half_us": space.refine_half_s * 1e6,
                           "ripple": "3-point Gauss-Hermite over the ECU's 0.5 % RMS"},
         "summary": summarize(injectors, len(failures)), "failures": failures,
         "injectors": injectors}

@@ -186,7 +186,8 @@ def _error_text(exc: BaseException) -> str:
 
 
 def run_study(fn: Callable[[Any], Any], tasks: Sequence[Any], config: EngineConfig = EngineConfig(),
-              name: str = "task", client: Any = None) -> StudyResult:
+              name: str = "task", client: Any = None,
+              on_outcome: Callable[[TaskOutcome], None] | None = None) -> StudyResult:
     """Run ``fn(tasks[i])`` for every ``i`` (see the module docstring).
 
     :param fn: a pure module-level function (pickled by reference to workers).
@@ -194,16 +195,18 @@ def run_study(fn: Callable[[Any], Any], tasks: Sequence[Any], config: EngineConf
     :param config: where to run (ignored when ``client`` is given).
     :param name: prefix of the task keys (``name-<index>``) and the progress label.
     :param client: an open ``distributed.Client`` to use instead of ``config``.
+    :param on_outcome: called in this thread with each outcome as it arrives.
     :returns: outcomes sorted by index; on Ctrl-C ``complete=False``.
     """
     t0 = time.perf_counter()
+    on_outcome = on_outcome or (lambda o: None)
     if client is None and config.serial:
-        res = _run_serial(fn, tasks, name, config.progress)
+        res = _run_serial(fn, tasks, name, config.progress, on_outcome)
     elif client is not None:
-        res = _run_dask(fn, tasks, name, config.progress, client)
+        res = _run_dask(fn, tasks, name, config.progress, client, on_outcome)
     else:
         with open_client(config) as c:
-            res = _run_dask(fn, tasks, name, config.progress, c)
+            res = _run_dask(fn, tasks, name, config.progress, c, on_outcome)
     res.outcomes.sort(key=lambda o: o.index)
     res.wall_s = time.perf_counter() - t0
     return res
@@ -225,22 +228,32 @@ def _progress(enabled: bool, total: int, label: str) -> Iterator[Callable[[], No
         yield lambda: bar.advance(tid)
 
 
-def _run_serial(fn, tasks, name, progress) -> StudyResult:
+def _run_serial(fn, tasks, name, progress, on_outcome) -> StudyResult:
     res = StudyResult(len(tasks), engine="serial (this process)")
     with _progress(progress, len(tasks), name) as advance:
         try:
             for i, arg in enumerate(tasks):
                 try:
-                    res.outcomes.append(TaskOutcome(i, fn(arg)))
+                    outcome = TaskOutcome(i, fn(arg))
                 except Exception as exc:   # a failed task is reported, the study goes on
-                    res.outcomes.append(TaskOutcome(i, error=_error_text(exc)))
+                    outcome = TaskOutcome(i, error=_error_text(exc))
+                res.outcomes.append(outcome)
                 advance()
+                on_outcome(outcome)
         except KeyboardInterrupt:
             res.complete = False
     return res
 
 
-def _run_dask(fn, tasks, name, progress, client) -> StudyResult:
+def _outcome(i: int, fut) -> TaskOutcome:
+    """The outcome of a future that is done."""
+    if fut.status == "finished":
+        return TaskOutcome(i, fut.result())
+    exc = fut.exception() if fut.status == "error" else None   # raised, or KilledWorker
+    return TaskOutcome(i, error=_error_text(exc) if exc else f"task {fut.status}")
+
+
+def _run_dask(fn, tasks, name, progress, client, on_outcome) -> StudyResult:
     from distributed import as_completed
     n_workers = len(client.scheduler_info().get("workers", {}))
     res = StudyResult(len(tasks), engine=f"{engine_name()} ({n_workers} workers at "
@@ -253,17 +266,15 @@ def _run_dask(fn, tasks, name, progress, client) -> StudyResult:
         try:
             for fut in as_completed(futures):
                 pending.discard(fut)
-                i = index[fut.key]
-                if fut.status == "finished":
-                    res.outcomes.append(TaskOutcome(i, fut.result()))
-                else:   # "error" (the task raised, or KilledWorker) or "cancelled"
-                    exc = fut.exception()
-                    res.outcomes.append(TaskOutcome(i, error=_error_text(exc) if exc else
-                                                    f"task {fut.status}"))
+                res.outcomes.append(_outcome(index[fut.key], fut))
                 advance()
+                on_outcome(res.outcomes[-1])
         except KeyboardInterrupt:
             res.complete = False
-            client.cancel(list(pending))
+            # keep what finished but was not handed out yet; cancel the rest
+            done = [f for f in pending if f.status == "finished"]
+            res.outcomes += [_outcome(index[f.key], f) for f in done]
+            client.cancel([f for f in pending if f.status != "finished"])
     return res
 
 

@@ -18,7 +18,7 @@ Specification:
 * Each ``set`` that changes supply, pressure, temperature or injection time
   starts an operating point. Per operating point and stop ("opening",
   "closing"), against ``W_best`` (:func:`.metrics.best_achievable` with
-  :data:`.metrics.FLEET_SPACE`, 40/10/2 us grids, expected over the ripple):
+  :data:`.metrics.FLEET_SPACE`, 40/5/1 us grids, expected over the ripple):
   ``cycles_to_converge`` (measurements from the change until the true
   energy W <= 1.1 W_best; measurement 1 is the first event at the new
   point; None = never), ``mean_over_best`` (mean W / W_best),

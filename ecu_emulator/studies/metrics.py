@@ -19,17 +19,24 @@ import numpy as np
 from ..controller.calibration import SearchSpace, ripple_quadrature, search
 from ..plant import DrivePattern, InjectorParameters, OperatingPoint
 
-__all__ = ["Best", "FLEET_SPACE", "best_achievable", "cycles_until"]
+__all__ = ["Best", "FLEET_SPACE", "QUICK_SPACE", "best_achievable", "cycles_until"]
 
 STOPS = ("opening", "closing")
 
 #: The fleet's W_best search, affordable per injector and operating point:
-#: 40 us coarse grid over the whole window (550 candidates), 10 us within
-#: +-40 us of the best coarse point, 2 us within +-10 us of the best so far;
-#: about 2,900 events per operating point with the ripple rule (the
-#: benchmark's default :class:`SearchSpace` is 20 / 5 / 1 us, about 8,000).
-FLEET_SPACE = SearchSpace(coarse_s=40e-6, fine_s=10e-6, fine_half_s=40e-6, robust_fine_s=0.0,
-                          refine_s=2e-6, refine_half_s=10e-6)
+#: a 40 us coarse grid over the whole window (550 candidates), 5 us within
+#: +-30 us of the best coarse point, 1 us within +-5 us of the best so far;
+#: about 3,400 events per operating point with the three-point ripple rule
+#: (the benchmark's default :class:`SearchSpace`, 20 / 5 / 1 us, about
+#: 8,000). Like every grid search of a landscape with several narrow
+#: valleys it finds a local minimum: the closest the reference gets to the
+#: true best is that of the basin the coarse grid picks.
+FLEET_SPACE = SearchSpace(coarse_s=40e-6, fine_s=5e-6, fine_half_s=30e-6, robust_fine_s=0.0,
+                          refine_s=1e-6, refine_half_s=5e-6)
+#: A smoke-test W_best (80 us coarse, 20 us within +-40 us, no refine; about
+#: 600 events per operating point): for checking a set-up, not for numbers.
+QUICK_SPACE = SearchSpace(coarse_s=80e-6, fine_s=20e-6, fine_half_s=40e-6, robust_fine_s=0.0,
+                          refine_s=0.0)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,159 @@
+"""The study engine on a real dask.distributed LocalCluster (no mocks):
+serial and 2-worker results equal, a failing task named while the rest
+completes, a worker killed mid-run, Ctrl-C, and the workers' set-up."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cloudpickle
+import numpy as np
+import pytest
+
+from ecu_emulator.studies.engine import (EngineConfig, EngineError, open_client, run_study,
+                                         task_rng, task_seed)
+
+# The workers cannot import this test module: ship its functions by value.
+cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+GATE_TIMEOUT_S = 120.0
+
+
+def seeded_task(arg: tuple[int, int]) -> float:
+    """A pure task: a draw from its own seed; index 3 raises."""
+    seed, i = arg
+    if i == 3:
+        raise ValueError(f"task {i} refuses")
+    return float(task_rng(seed, i).normal())
+
+
+def gated_task(arg: tuple[int, int, str]) -> float:
+    """Like seeded_task but waits until the file ``gate`` exists (so a test
+    controls when tasks may finish)."""
+    seed, i, gate = arg
+    t_end = time.monotonic() + GATE_TIMEOUT_S
+    while not os.path.exists(gate):
+        if time.monotonic() > t_end:
+            raise TimeoutError("gate never opened")
+        time.sleep(0.01)
+    return float(task_rng(seed, i).normal())
+
+
+def numba_threads(_: int) -> int:
+    import numba
+    return int(numba.config.NUMBA_NUM_THREADS)
+
+
+def wait_for(cond, timeout_s: float = 60.0, what: str = "condition"):
+    t_end = time.monotonic() + timeout_s
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def client():
+    with open_client(EngineConfig(workers=2, progress=False)) as c:
+        c.wait_for_workers(2, timeout=120)
+        yield c
+
+
+def test_task_seed_is_the_spawned_child():
+    child = np.random.SeedSequence(7).spawn(5)[4]
+    assert task_seed(7, 4).generate_state(4).tolist() == child.generate_state(4).tolist()
+    assert task_seed(7, 4).generate_state(1)[0] != task_seed(7, 3).generate_state(1)[0]
+
+
+def test_two_workers_equal_serial_and_a_failing_task_is_named(client):
+    tasks = [(11, i) for i in range(8)]
+    serial = run_study(seeded_task, tasks, EngineConfig(workers=0, progress=False))
+    dist = run_study(seeded_task, tasks, client=client, config=EngineConfig(progress=False))
+    assert [o.index for o in dist.outcomes] == list(range(8))
+    assert dist.outcomes == serial.outcomes
+    assert [o.index for o in dist.failures] == [3]
+    assert dist.failures[0].error == "ValueError: task 3 refuses"
+    assert dist.complete and not dist.ok
+    assert all(o.ok for o in dist.outcomes if o.index != 3)
+    assert "2 workers" in dist.engine
+
+
+def test_workers_run_one_numba_thread(client):
+    res = run_study(numba_threads, [0, 1, 2, 3], client=client,
+                    config=EngineConfig(progress=False))
+    assert [o.value for o in res.outcomes] == [1, 1, 1, 1]
+
+
+def test_a_killed_worker_changes_nothing(client, tmp_path: Path):
+    gate = str(tmp_path / "gate")
+    tasks = [(5, i, gate) for i in range(6)]
+    expected = [float(task_rng(5, i).normal()) for i in range(6)]
+    box = {}
+    runner = threading.Thread(target=lambda: box.setdefault(
+        "res", run_study(gated_task, tasks, client=client, config=EngineConfig(progress=False))))
+    runner.start()
+    # Both workers hold a task (blocked on the gate): kill one of them.
+    busy = wait_for(lambda: (lambda p: p if len(p) == 2 and all(p.values()) else None)(
+        client.processing()), what="both workers busy")
+    victim = sorted(busy)[0]
+    pid = client.run(os.getpid, workers=[victim])[victim]
+    os.kill(pid, signal.SIGKILL)
+    wait_for(lambda: victim not in client.scheduler_info()["workers"], what="worker removed")
+    Path(gate).touch()
+    runner.join(timeout=180)
+    assert not runner.is_alive()
+    res = box["res"]
+    assert res.ok
+    assert [o.value for o in res.outcomes] == expected
+    client.wait_for_workers(2, timeout=120)   # the nanny restarted it for the next tests
+
+
+def test_ctrl_c_cancels_and_keeps_what_is_done(client, tmp_path: Path):
+    gate = str(tmp_path / "gate")      # tasks 2.. wait on a gate opened only at the end
+    tasks = [(9, i, gate if i >= 2 else "/") for i in range(6)]
+    seen = []
+
+    def ctrl_c_after_two(outcome):
+        # Ctrl-C is a KeyboardInterrupt in the main thread, here at the moment
+        # the second result has arrived.
+        seen.append(outcome.index)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    res = run_study(gated_task, tasks, client=client, name="ctrlc",
+                    config=EngineConfig(progress=False), on_outcome=ctrl_c_after_two)
+    assert not res.complete and not res.ok
+    assert [o.index for o in res.outcomes] == [0, 1]
+    assert [o.value for o in res.outcomes] == [float(task_rng(9, i).normal()) for i in (0, 1)]
+    Path(gate).touch()                 # free the workers of the cancelled, running tasks
+    wait_for(lambda: not any(str(k).startswith("ctrlc-") for k in client.run_on_scheduler(
+        _scheduler_keys)), what="tasks released")
+
+
+def _scheduler_keys(dask_scheduler=None):
+    return [str(k) for k in dask_scheduler.tasks]
+
+
+def test_an_unreachable_scheduler_is_one_message():
+    with pytest.raises(EngineError, match="cannot connect to the Dask scheduler at "
+                                          "tcp://127.0.0.1:9"):
+        run_study(seeded_task, [(0, 0)], EngineConfig(scheduler="tcp://127.0.0.1:9",
+                                                      connect_timeout_s=2, progress=False))
+
+
+def test_serial_path_ctrl_c_keeps_what_is_done():
+    def interrupting(i):
+        if i == 2:
+            raise KeyboardInterrupt
+        return i
+    res = run_study(interrupting, [0, 1, 2, 3], EngineConfig(workers=0, progress=False))
+    assert not res.complete
+    assert [o.value for o in res.outcomes] == [0, 1]
