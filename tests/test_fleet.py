@@ -1,0 +1,144 @@
+"""``bench-tool fleet`` on real Dask clusters (no mocks): serial, a
+2-worker LocalCluster and a scheduler and worker started here with
+``dask scheduler`` / ``dask worker`` give the same injectors; a failing
+injector is named and the exit code is non-zero. Small fleets (3
+injectors, one operating point, 3 cycles, the --quick W_best search)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bench_tool.cli import main as bench_main
+from bench_tool.fleet_cli import scenario_steps
+from ecu_emulator.studies.fleet import FleetStep
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ONE_POINT = """name = "one_point"
+[[steps]]
+set = { n_engine_rpm = 3000, t_inj_us = 4500, u_supply_V = 12.0, p_gas_bar = 9.3, T_coil_degC = 58.7 }
+[[steps]]
+wait_cycles = 3
+[[steps]]
+expect = { metric = "w_open_true", cylinders = "all", below = 0.0, within_cycles = 1 }
+"""
+N = 3
+
+
+def fleet(tmp: Path, name: str, *extra: str, scenario: str = ONE_POINT) -> tuple[int, dict]:
+    sc = tmp / f"{name}.toml"
+    sc.write_text(scenario)
+    out = tmp / name
+    rc = bench_main(["fleet", "--injectors", str(N), "--scenario", str(sc), "--quick",
+                     "--seed", "4", "--no-progress", "--out", str(out), *extra])
+    return rc, json.loads((out / "fleet.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory) -> dict:
+    rc, doc = fleet(tmp_path_factory.mktemp("serial"), "serial", "--workers", "0")
+    assert rc == 0
+    return doc
+
+
+def test_serial_fleet_json_has_every_injector_and_the_summary(serial, tmp_path_factory):
+    assert serial["complete"] and serial["failures"] == []
+    assert [inj["index"] for inj in serial["injectors"]] == list(range(N))
+    for inj in serial["injectors"]:
+        for stop in ("opening", "closing"):
+            assert len(inj["cycles_to_converge"][stop]) == 1      # one operating point
+            assert len(inj["trajectory"][stop]) == 4              # 3 + 1 cycles
+            assert inj["mean_over_best"][stop][0] > 0
+        assert isinstance(inj["cliff_hits"], int) and isinstance(inj["never_converged"], int)
+    # injectors differ (each drawn from the scatter with its own seed)
+    assert len({inj["injector"]["r20_ohm"] for inj in serial["injectors"]}) == N
+    s = serial["summary"]
+    assert s["injectors"] == N and s["failed_tasks"] == 0
+    assert s["opening"]["episodes"] == N
+    assert set(s["opening"]["mean_over_best"]) >= {"median", "p95", "max"}
+    assert serial["w_best_search"]["coarse_us"] == pytest.approx(80.0)
+
+
+def test_local_cluster_of_two_workers_gives_the_serial_result(serial, tmp_path):
+    rc, doc = fleet(tmp_path, "two", "--workers", "2")
+    assert rc == 0
+    assert doc["injectors"] == serial["injectors"]
+    assert "2 workers" in doc["ran_on"]
+    for png in ("cycles_to_converge.png", "energy_ratio.png", "worst_trajectories.png"):
+        assert (tmp_path / "two" / png).stat().st_size > 1000
+
+
+def test_failing_injectors_are_named_and_the_exit_code_is_1(tmp_path):
+    bad = ONE_POINT.replace("u_supply_V = 12.0", "u_supply_V = 30.0")
+    rc, doc = fleet(tmp_path, "bad", "--workers", "0", scenario=bad)
+    assert rc == 1
+    assert [f["index"] for f in doc["failures"]] == list(range(N))
+    assert all(f["error"].startswith("ValueError: u_supply_V = 30.0 is outside") for f in
+               doc["failures"])
+    assert doc["summary"]["failed_tasks"] == N and doc["injectors"] == []
+
+
+def test_scenario_file_becomes_the_fleet_schedule():
+    steps = scenario_steps(REPO / "scenarios" / "fig11_supply_step.toml")
+    assert [s.action for s in steps] == ["set", "mode", "cycles", "cycles", "set", "cycles",
+                                         "cycles", "cycles"]
+    assert steps[2] == FleetStep("cycles", 40) and steps[4].arg == {"u_supply_V": 10.0}
+
+
+def _wait_for(cond, timeout_s: float, what: str):
+    t_end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def test_fleet_on_a_scheduler_and_worker_started_here(serial, tmp_path):
+    sched_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    log = open(tmp_path / "dask.log", "w")
+    procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1",
+                               "--port", "0", "--no-dashboard", "--scheduler-file",
+                               str(sched_file)], stdout=log, stderr=subprocess.STDOUT, env=env)]
+    try:
+        _wait_for(lambda: sched_file.exists() and sched_file.stat().st_size > 0 and
+                  "address" in sched_file.read_text(), 60, "the scheduler file")
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        procs.append(subprocess.Popen([str(BIN / "dask"), "worker", "--scheduler-file",
+                                       str(sched_file), "--host", "127.0.0.1", "--nthreads", "1",
+                                       "--nworkers", "1", "--no-dashboard"],
+                                      stdout=log, stderr=subprocess.STDOUT, env=env,
+                                      cwd=tmp_path))
+        from distributed import Client
+        with Client(address, timeout=30) as c:
+            c.wait_for_workers(1, timeout=120)
+        rc, doc = fleet(tmp_path, "external", "--scheduler", address)
+        assert rc == 0
+        assert doc["injectors"] == serial["injectors"]
+        assert address in doc["ran_on"]
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        log.close()
+
+
+def test_unreachable_scheduler_exit_3(tmp_path, capsys):
+    rc = bench_main(["fleet", "--injectors", "1", "--scheduler", "tcp://127.0.0.1:9", "--quick",
+                     "--no-progress", "--out", str(tmp_path / "x")])
+    assert rc == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot connect to the Dask scheduler" in err[0]
