@@ -145,7 +145,7 @@ def _apply(ecu: Ecu, step: FleetStep) -> None:
                 pass
 
 
-def _run_schedule(ecu: Ecu, spec: FleetSpec) -> list[_Point]:
+def run_schedule(ecu: Ecu, spec: FleetSpec) -> list[_Point]:
     """Run the steps; the per-cycle true energies of each operating point
     (points without a cycle are dropped)."""
     op0 = ecu.config.initial_op
@@ -199,7 +199,7 @@ def run_injector(task: InjectorTask) -> dict:
     spec = task.spec
     ecu = injector_ecu(spec, task.index)
     plant = ecu.plants[0]
-    points = _run_schedule(ecu, spec)
+    points = run_schedule(ecu, spec)
     no_brake = PulsePatternUs(0.0, 0.0, 0.0, 0.0)
     bests: dict[tuple, Any] = {}
     out_points = []

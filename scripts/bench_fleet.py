@@ -1,0 +1,154 @@
+#!/usr/bin/env python3
+"""Benchmark of the fleet study on dask.distributed (issue 11's acceptance).
+
+Runs the same fleet (``--injectors`` injectors, the default schedule 12 ->
+13.5 -> 10 V with ``--cycles`` cycles each, the fleet's W_best search) on a
+LocalCluster of 1 and of 2 worker processes (127.0.0.1, one thread and one
+numba thread each; the workers are warmed up first, so the compiled plant
+is loaded before the clock starts), and reports:
+
+* ``engine``: "dask.distributed <version>";
+* ``injectors``, ``wall_s`` per worker count (the study only, cluster
+  start-up in ``startup_s``);
+* ``identical``: the per-injector results on 1 and on 2 workers are equal;
+* ``speedup``: wall time on 1 worker / on 2 workers;
+* ``ms_per_cylinder_cycle``: ``Ecu.step()`` of the default four-cylinder
+  ECU timed in this process, per cylinder and engine cycle;
+* ``cost``: per injector and per injector x operating point [core-s], and
+  the share of the W_best search in it (one injector timed in this process);
+* ``estimate_10k_x_10_in_1h``: the worker cores needed for 10,000 injectors
+  x 10 operating points in one hour at the measured cost per injector x
+  operating point and the measured parallel efficiency (speedup / 2).
+
+Usage: ``scripts/bench_fleet.py [--out FILE.json] [--injectors N] [--cycles K]``
+(the default, 8 injectors x 3 points x 30 cycles, takes a few minutes on a
+2-core machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from ecu_emulator.ecu import Ecu, warm_up
+from ecu_emulator.ecu_types import PulsePatternUs
+from ecu_emulator.studies.engine import EngineConfig, engine_name, open_client, run_study
+from ecu_emulator.studies.fleet import (FleetSpec, InjectorTask, run_schedule, default_steps,
+                                        injector_ecu, run_injector)
+from ecu_emulator.studies.metrics import best_achievable
+
+POINTS_TARGET, INJECTORS_TARGET, HOUR_S = 10, 10_000, 3600.0
+
+
+def _warm(_: int = 0) -> float:
+    """Load the compiled plant in a worker (one engine cycle)."""
+    return warm_up()
+
+
+def time_step(cycles: int = 40) -> float:
+    """ms per cylinder-cycle of ``Ecu.step()`` (default ECU, after 5 warm-up cycles)."""
+    ecu = Ecu()
+    for _ in range(5):
+        ecu.step()
+    t0 = time.perf_counter()
+    for _ in range(cycles):
+        ecu.step()
+    return (time.perf_counter() - t0) / cycles / ecu.n_cylinders * 1e3
+
+
+def time_parts(spec: FleetSpec) -> dict:
+    """One injector in this process: closed-loop and W_best seconds."""
+    ecu = injector_ecu(spec, 0)
+    t0 = time.perf_counter()
+    points = run_schedule(ecu, spec)
+    t_loop = time.perf_counter() - t0
+    pattern = ecu.drive_pattern(PulsePatternUs(0.0, 0.0, 0.0, 0.0))
+    t0 = time.perf_counter()
+    for pt in points:
+        best_achievable(ecu.plants[0], pt.op, pattern, spec.space, ecu.config.gas_ripple_rel)
+    t_best = time.perf_counter() - t0
+    return {"closed_loop_s": t_loop, "w_best_s": t_best, "points": len(points),
+            "w_best_share": t_best / (t_best + t_loop)}
+
+
+def run_on(workers: int, tasks: list) -> tuple[list, float, float]:
+    """(values, study wall s, cluster start-up s) on a LocalCluster."""
+    t0 = time.perf_counter()
+    with open_client(EngineConfig(workers=workers)) as client:
+        client.wait_for_workers(workers, timeout=300)
+        client.run(_warm)
+        startup = time.perf_counter() - t0
+        res = run_study(run_injector, tasks, EngineConfig(progress=True), name=f"{workers} worker(s)",
+                        client=client)
+    if not res.ok:
+        raise SystemExit(f"bench_fleet: the study on {workers} worker(s) failed: "
+                         f"{[o.error for o in res.failures] or 'interrupted'}")
+    return res.values(), res.wall_s, startup
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, help="write the results as JSON here")
+    ap.add_argument("--injectors", type=int, default=8)
+    ap.add_argument("--cycles", type=int, default=30, help="cycles per operating point")
+    ns = ap.parse_args(argv)
+    if ns.injectors < 1 or ns.cycles < 1:
+        print("bench_fleet: --injectors and --cycles must be >= 1", file=sys.stderr)
+        return 2
+    if ns.out is not None and not ns.out.parent.is_dir():
+        print(f"bench_fleet: cannot write {ns.out}: no directory {ns.out.parent}", file=sys.stderr)
+        return 2
+    spec = FleetSpec(steps=default_steps(ns.cycles), seed=0)
+    tasks = [InjectorTask(i, spec) for i in range(ns.injectors)]
+    warm_up()
+    ms_cyl = time_step()
+    parts = time_parts(spec)
+    runs = {w: run_on(w, tasks) for w in (1, 2)}
+    wall = {w: r[1] for w, r in runs.items()}
+    speedup = wall[1] / wall[2]
+    per_injector = wall[1] / ns.injectors
+    per_point = per_injector / parts["points"]
+    efficiency = min(speedup / 2.0, 1.0)
+    core_s = INJECTORS_TARGET * POINTS_TARGET * per_point
+    out = {
+        "engine": engine_name(), "injectors": ns.injectors,
+        "schedule": f"12 -> 13.5 -> 10 V, {ns.cycles} cycles each",
+        "wall_s": {str(w): wall[w] for w in wall},
+        "startup_s": {str(w): runs[w][2] for w in runs},
+        "identical": runs[1][0] == runs[2][0],
+        "speedup": speedup, "ms_per_cylinder_cycle": ms_cyl,
+        "cost": {"core_s_per_injector": per_injector,
+                 "core_s_per_injector_point": per_point, **parts},
+        "estimate_10k_x_10_in_1h": {
+            "core_s": core_s, "parallel_efficiency": efficiency,
+            "worker_cores": math.ceil(core_s / HOUR_S / efficiency)},
+    }
+    from rich.console import Console
+    from rich.table import Table
+    t = Table(title=f"fleet benchmark ({out['engine']}, {ns.injectors} injectors, "
+                    f"{out['schedule']})")
+    for col in ("measure", "value"):
+        t.add_column(col)
+    for w in wall:
+        t.add_row(f"wall, {w} worker(s)", f"{wall[w]:.1f} s (start-up {runs[w][2]:.1f} s)")
+    t.add_row("identical on 1 and 2 workers", str(out["identical"]))
+    t.add_row("speedup 2 vs 1 workers", f"{speedup:.2f}")
+    t.add_row("Ecu.step per cylinder-cycle", f"{ms_cyl:.2f} ms")
+    t.add_row("cost per injector x operating point", f"{per_point:.2f} core-s "
+              f"(W_best search {parts['w_best_share'] * 100:.0f} %)")
+    t.add_row("10,000 injectors x 10 points in 1 h",
+              f"{out['estimate_10k_x_10_in_1h']['worker_cores']} worker cores")
+    Console().print(t)
+    print(json.dumps(out, indent=1))
+    if ns.out is not None:
+        ns.out.write_text(json.dumps(out, indent=1))
+        print(f"wrote {ns.out}")
+    return 0 if out["identical"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
