@@ -79,7 +79,8 @@ def add_fleet_subcommand(subparsers) -> None:
                    help="LocalCluster worker processes (default: one per core; 0 = serial "
                         "in this process)")
     p.add_argument("--quick", action="store_true",
-                   help="a coarse W_best search (80/20 us) for smoke tests, not for numbers")
+                   help="a coarse W_best search (80/20 us, polished at 10/5 us) for smoke tests, "
+                        "not for numbers")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(handler=cmd_fleet)
@@ -106,7 +107,7 @@ def cmd_fleet(args: argparse.Namespace, console) -> int:
     from ecu_emulator.studies.engine import EngineConfig, EngineError, engine_name, run_study
     from ecu_emulator.studies.fleet import (FleetSpec, InjectorTask, default_steps, run_injector,
                                             summarize)
-    from ecu_emulator.studies.metrics import FLEET_SPACE, QUICK_SPACE
+    from ecu_emulator.studies.metrics import FLEET_SEARCH, QUICK_SEARCH
 
     from .scenario import ScenarioError
 
@@ -119,7 +120,7 @@ def cmd_fleet(args: argparse.Namespace, console) -> int:
     except OSError as exc:
         print(f"fleet: cannot create {args.out}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    space = QUICK_SPACE if args.quick else FLEET_SPACE
+    space = QUICK_SEARCH if args.quick else FLEET_SEARCH
     if args.scenario is not None:
         try:
             steps = scenario_steps(args.scenario)
@@ -145,11 +146,7 @@ def cmd_fleet(args: argparse.Namespace, console) -> int:
         "wall_s": res.wall_s, "seed": args.seed, "n_injectors": args.injectors,
         "scenario": str(args.scenario) if args.scenario else "default: 12 -> 13.5 -> 10 V",
         "cycles_per_point": args.cycles if args.scenario else (args.cycles or 30),
-        "w_best_search": {"coarse_us": space.coarse_s * 1e6, "fine_us": space.fine_s * 1e6,
-                          "fine_half_us": space.fine_half_s * 1e6,
-                          "refine_us": space.refine_s * 1e6,
-                          "refine_half_us": space.refine_half_s * 1e6,
-                          "ripple": "3-point Gauss-Hermite over the ECU's 0.5 % RMS"},
+        "w_best_search": _describe_search(space),
         "summary": summarize(injectors, len(failures)), "failures": failures,
         "injectors": injectors}
     path = args.out / "fleet.json"
@@ -165,6 +162,22 @@ def cmd_fleet(args: argparse.Namespace, console) -> int:
                       f"done, written as incomplete[/yellow]")
         return EXIT_INTERRUPTED
     return EXIT_FAILED if failures else EXIT_OK
+
+
+def _describe_search(space) -> dict:
+    """The W_best search's grids [us] for fleet.json."""
+    def grids(sp) -> dict:
+        return {"coarse_us": sp.coarse_s * 1e6, "fine_us": sp.fine_s * 1e6,
+                "fine_half_us": sp.fine_half_s * 1e6, "refine_us": sp.refine_s * 1e6,
+                "refine_half_us": sp.refine_half_s * 1e6}
+    return {"locate_at_nominal_pressure": grids(space.locate),
+            "polish_with_ripple": {"half_us": space.polish_half_s * 1e6,
+                                   "coarse_us": space.polish_coarse_s * 1e6,
+                                   "fine_us": space.polish_fine_s * 1e6,
+                                   "fine_half_us": space.polish_fine_half_s * 1e6,
+                                   "refine_us": space.polish_refine_s * 1e6,
+                                   "refine_half_us": space.polish_refine_half_s * 1e6},
+            "ripple": "3-point Gauss-Hermite over the ECU's 0.5 % RMS"}
 
 
 def _fmt_q(q: dict | None, fmt: str = "{:.3g}") -> str:

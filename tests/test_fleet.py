@@ -63,7 +63,7 @@ def test_serial_fleet_json_has_every_injector_and_the_summary(serial, tmp_path_f
     assert s["injectors"] == N and s["failed_tasks"] == 0
     assert s["opening"]["episodes"] == N
     assert set(s["opening"]["mean_over_best"]) >= {"median", "p95", "max"}
-    assert serial["w_best_search"]["coarse_us"] == pytest.approx(80.0)
+    assert serial["w_best_search"]["locate_at_nominal_pressure"]["coarse_us"] == pytest.approx(80.0)
 
 
 def test_local_cluster_of_two_workers_gives_the_serial_result(serial, tmp_path):

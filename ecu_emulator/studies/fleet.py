@@ -18,7 +18,9 @@ Specification:
 * Each ``set`` that changes supply, pressure, temperature or injection time
   starts an operating point. Per operating point and stop ("opening",
   "closing"), against ``W_best`` (:func:`.metrics.best_achievable` with
-  :data:`.metrics.FLEET_SPACE`, 40/5/1 us grids, expected over the ripple):
+  :data:`.metrics.FLEET_SEARCH`: located on 20/5 us grids at the nominal
+  pressure, polished on 10/2/1 us grids within +-40 us, expected over the
+  ripple):
   ``cycles_to_converge`` (measurements from the change until the true
   energy W <= 1.1 W_best; measurement 1 is the first event at the new
   point; None = never), ``mean_over_best`` (mean W / W_best),
@@ -42,7 +44,7 @@ from ..ecu import Ecu, EcuConfig, ScatterSpec, ThermalModel
 from ..ecu_types import ControlMode, OperatingPointCommand, PulsePatternUs, UnsafePatternError
 from ..plant import OperatingPoint
 from .engine import task_seed
-from .metrics import FLEET_SPACE, STOPS, best_achievable, cycles_until
+from .metrics import FLEET_SEARCH, STOPS, TwoStageSearch, best_achievable, cycles_until
 
 __all__ = ["FleetSpec", "FleetStep", "InjectorTask", "default_steps", "run_injector",
            "summarize", "SET_FIELDS"]
@@ -86,7 +88,7 @@ class FleetSpec:
     seed: int = 0
     max_cycles_per_point: int | None = None
     scatter: ScatterSpec = field(default_factory=ScatterSpec)
-    space: SearchSpace = FLEET_SPACE
+    space: SearchSpace | TwoStageSearch = FLEET_SEARCH
     converge_factor: float = 1.1
     cliff_fraction: float = 0.5
 
