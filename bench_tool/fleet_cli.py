@@ -209,7 +209,8 @@ def _print_summary(console, doc: dict, path: Path, plots: list[Path]) -> None:
 def _worst(injectors: list[dict], n: int) -> list[dict]:
     """The injectors with the highest mean W / W_best at any point and stop."""
     def badness(inj: dict) -> float:
-        return max(x for s in ("opening", "closing") for x in inj["mean_over_best"][s])
+        return max((x for s in ("opening", "closing") for x in inj["mean_over_best"][s]),
+                   default=0.0)
     return sorted(injectors, key=badness, reverse=True)[:n]
 
 

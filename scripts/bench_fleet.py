@@ -105,9 +105,13 @@ def main(argv: list[str] | None = None) -> int:
     spec = FleetSpec(steps=default_steps(ns.cycles), seed=0)
     tasks = [InjectorTask(i, spec) for i in range(ns.injectors)]
     warm_up()
+    print("timing Ecu.step and one injector in this process ...", flush=True)
     ms_cyl = time_step()
     parts = time_parts(spec)
-    runs = {w: run_on(w, tasks) for w in (1, 2)}
+    runs = {}
+    for w in (1, 2):
+        print(f"fleet of {ns.injectors} on {w} worker(s) ...", flush=True)
+        runs[w] = run_on(w, tasks)
     wall = {w: r[1] for w, r in runs.items()}
     speedup = wall[1] / wall[2]
     per_injector = wall[1] / ns.injectors

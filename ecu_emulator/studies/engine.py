@@ -44,7 +44,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 __all__ = ["EngineConfig", "EngineError", "StudyResult", "TaskOutcome", "engine_name",
-           "describe_failures", "open_client", "run_study", "task_seed", "task_rng"]
+           "open_client", "run_study", "task_seed", "task_rng"]
 
 #: Environment of every worker the engine starts: one numba thread, so that
 #: W single-threaded workers share W cores instead of each spawning its own
@@ -261,25 +261,18 @@ def _run_dask(fn, tasks, name, progress, client, on_outcome) -> StudyResult:
     keys = [f"{name}-{i}" for i in range(len(tasks))]
     index = {k: i for i, k in enumerate(keys)}
     futures = [client.submit(fn, arg, key=k, pure=False) for k, arg in zip(keys, tasks)]
-    pending = set(futures)
     with _progress(progress, len(tasks), name) as advance:
         try:
             for fut in as_completed(futures):
-                pending.discard(fut)
                 res.outcomes.append(_outcome(index[fut.key], fut))
                 advance()
                 on_outcome(res.outcomes[-1])
         except KeyboardInterrupt:
             res.complete = False
-            # keep what finished but was not handed out yet; cancel the rest
-            done = [f for f in pending if f.status == "finished"]
-            res.outcomes += [_outcome(index[f.key], f) for f in done]
-            client.cancel([f for f in pending if f.status != "finished"])
+            # Keep what finished but was not recorded yet (also the one whose
+            # result was being fetched when Ctrl-C came); cancel the rest.
+            have = {o.index for o in res.outcomes}
+            rest = [f for f in futures if index[f.key] not in have]
+            res.outcomes += [_outcome(index[f.key], f) for f in rest if f.status == "finished"]
+            client.cancel([f for f in rest if f.status != "finished"])
     return res
-
-
-def describe_failures(result: StudyResult, label: Callable[[int], str] | None = None) -> list[str]:
-    """One line per failed task: ``"<label>: <error>"``."""
-    label = label or (lambda i: f"task {i}")
-    return [f"{label(o.index)}: {o.error}" for o in result.failures]
-
