@@ -93,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="allow --serve-remote on a non-loopback address and udp_multicast "
                              "with hop_limit > 0")
     parser.add_argument("--seed", type=int, default=0, help="seed of the emulated plant (default 0)")
+    from .controller.strategies import DEFAULT_STRATEGY, STRATEGIES
+    parser.add_argument("--strategy", choices=sorted(STRATEGIES), default=DEFAULT_STRATEGY,
+                        help="search strategy of the eight brake-pulse optimisers "
+                             "(default %(default)s)")
     parser.add_argument("--no-true-energy", action="store_true",
                         help="do not send ECU_EnergyTrue (behave like a real ECU)")
     parser.add_argument("--dbc", metavar="PATH", help="CAN contract (default: the repository's dbc/)")
@@ -217,7 +221,7 @@ def _run(ns: argparse.Namespace) -> int:
         contract = DbcContract(ns.dbc)
     except FileNotFoundError as exc:
         raise UsageError(str(exc)) from None
-    ecu = Ecu(seed=ns.seed)
+    ecu = Ecu(seed=ns.seed, strategy=ns.strategy)
     log.info("warm-up %.2f s", warm_up(ecu.config))
 
     stop = threading.Event()

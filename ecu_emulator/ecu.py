@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -178,10 +178,19 @@ class Ecu:
     ``ValueError`` (bad argument, names the field), ``UnsafePatternError``
     (a manual pattern outside the safe limits) or ``RuntimeError`` (not
     allowed in the safe state).
+
+    ``strategy`` (a name of ``controller.strategies.STRATEGIES``, e.g.
+    ``"nelder_mead"``) overrides ``config.channel.strategy``, the search
+    strategy of all eight optimisers.
     """
 
-    def __init__(self, config: EcuConfig | None = None, seed: int = 0) -> None:
-        self.config = cfg = config or EcuConfig()
+    def __init__(self, config: EcuConfig | None = None, seed: int = 0,
+                 strategy: str | None = None) -> None:
+        cfg = config or EcuConfig()
+        if strategy is not None:
+            # by name, as controller.strategies.STRATEGIES (ValueError if unknown)
+            cfg = replace(cfg, channel=replace(cfg.channel, strategy=strategy))
+        self.config = cfg
         self.seed = int(seed)
         ss = np.random.SeedSequence(self.seed)
         s_scatter, s_ripple, s_acq = ss.spawn(3)

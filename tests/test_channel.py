@@ -9,8 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ecu_emulator.controller.channel import (BaseTable, CylinderController, SafeLimits,
-                                             default_table_path)
+from ecu_emulator.controller.channel import (BaseTable, ChannelConfig, CylinderController,
+                                             SafeLimits, default_table_path)
 from ecu_emulator.controller.lookup_table import LookupTable, LUTGrid
 from ecu_emulator.ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReason,
                                     UnsafePatternError)
@@ -31,7 +31,13 @@ def small_table() -> BaseTable:
 
 
 def controller(mode=ControlMode.CLOSED_LOOP_2D) -> CylinderController:
-    c = CylinderController(1, small_table(), LIMITS, OP, mode=mode)
+    return controller_with(mode=mode)
+
+
+def controller_with(mode=ControlMode.CLOSED_LOOP_2D, strategy: str = "dfp") -> CylinderController:
+    """A controller past its first (no-brake) event, with ``strategy``."""
+    c = CylinderController(1, small_table(), LIMITS, OP, mode=mode,
+                           config=ChannelConfig(strategy=strategy))
     c.next_pattern()
     c.tell_energies(5e-3, 1e-2)        # the first (no-brake) event
     return c

@@ -68,8 +68,9 @@ from ..ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReas
 from ..plant.energy import EnergyWindow
 from ..plant.parameters import InjectorParameters, default_injector
 from .acquisition import SampledEvent
-from .dfp import DFPConfig, DFPOptimiser, PatternBounds, SearchMode
+from .dfp import DFPConfig, PatternBounds, SearchMode
 from .dfp import OptimiserState as DFPState
+from .strategies import STRATEGIES, Strategy, make_strategy
 from .lookup_table import LookupTable, Stop
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
                        TemperatureObserver, TemperatureObserverConfig, motion_onset)
@@ -268,6 +269,11 @@ class ChannelConfig:
     """Tuning of one cylinder's controller (sources in each field's comment).
 
     - ``dfp_open``/``dfp_close``: the two optimisers (see dfp.DFPConfig).
+    - ``strategy``: the search strategy of both optimisers, by name
+      (:data:`~ecu_emulator.controller.strategies.STRATEGIES`); a peer of
+      the DFP takes its defaults with the DFP tuning's ``scale_s``,
+      ``initial_step`` and ``max_step`` (the same units and step limits
+      on the same landscape).
     - ``observer``/``temperature``: the observers' tuning.
     - ``window``: the Eq. 15/16 energy window (the plant's default, so both
       energies use the same window).
@@ -309,6 +315,7 @@ class ChannelConfig:
 
     dfp_open: DFPConfig = field(default_factory=_dfp_tuned)
     dfp_close: DFPConfig = field(default_factory=_dfp_tuned)
+    strategy: str = "dfp"
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     temperature: TemperatureObserverConfig = field(default_factory=TemperatureObserverConfig)
     window: EnergyWindow = field(default_factory=EnergyWindow)
@@ -325,6 +332,9 @@ class ChannelConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.learn_fraction <= 1.0:
             raise ValueError("learn_fraction must be in [0, 1]")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {self.strategy!r}; choose one of "
+                             f"{', '.join(sorted(STRATEGIES))}")
 
 
 @dataclass(frozen=True)
@@ -344,7 +354,7 @@ class _StopState:
     """Book-keeping of one stop's optimiser (mutable, private)."""
 
     name: str
-    opt: DFPOptimiser
+    opt: Strategy
     reason: ReinitReason = ReinitReason.STARTUP
     n_converged_seen: int = 0
     n_reinit_seen: int = 0
@@ -411,8 +421,10 @@ class CylinderController:
         for name, _, _ in STOPS:
             r = np.asarray(self.config.trust_radius_s, float)
             st = _StopState(name, None, box_lo=-r, box_hi=r)        # type: ignore[arg-type]
-            st.opt = DFPOptimiser(np.zeros(2), self._box(name, st), cfgs[name],
-                                  self._search_mode())
+            dfp = cfgs[name]
+            st.opt = make_strategy(self.config.strategy, np.zeros(2), self._box(name, st),
+                                   mode=self._search_mode(), config=dfp, scale_s=dfp.scale_s,
+                                   initial_step=dfp.initial_step, max_step=dfp.max_step)
             self._stops[name] = st
         self.n_learned = 0
 
@@ -438,8 +450,8 @@ class CylinderController:
         """Last measured operating point (U [V], p [bar], T-estimate [deg C])."""
         return self._op
 
-    def optimiser(self, stop: str) -> DFPOptimiser:
-        """The DFP optimiser of ``stop`` ("opening"/"closing"); it works on
+    def optimiser(self, stop: str) -> Strategy:
+        """The optimiser (search strategy) of ``stop`` ("opening"/"closing"); it works on
         the offsets ``[dt_p, dt_b]`` [s] from the table's base values."""
         return self._stops[stop].opt
 

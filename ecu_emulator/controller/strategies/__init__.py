@@ -1,0 +1,88 @@
+"""Search strategies for the brake pulses, behind one calling convention.
+
+The paper's DFP (:class:`~ecu_emulator.controller.dfp.DFPOptimiser`) and
+its peers are ask/tell objects with the same constructor arguments (start,
+bounds, noise) and the same snapshot (see :mod:`.base`), chosen by name as
+``scipy.optimize.minimize`` dispatches its ``method=``::
+
+    s = make_strategy("nelder_mead", start_s, bounds, noise=2e-6)
+
+Names (:data:`STRATEGIES`):
+
+- ``"dfp"``: the paper's Davidon-Fletcher-Powell quasi-Newton search with
+  finite-difference gradients and line searches (sections 5.1-5.2);
+- ``"bayes"``: Gaussian-process Bayesian optimisation run-to-run
+  (Moya-Lasheras & Sagues 2020), :mod:`.bayes`;
+- ``"nelder_mead"``: run-to-run simplex (Tsai, Koch & Saif 2008), :mod:`.nelder_mead`;
+- ``"spsa"``: simultaneous-perturbation stochastic approximation, :mod:`.spsa`.
+
+:data:`DEFAULT_STRATEGY` is the one ``scripts/bench_optimisers.py`` found
+best (lowest mean energy over the scenarios relative to the best achievable).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+from ..dfp import DFPConfig, DFPOptimiser, SearchMode
+from .base import PeerConfig, PeerStrategy
+from .bayes import BayesConfig, BayesStrategy
+from .monitor import LevelMonitor, MonitorConfig
+from .nelder_mead import NelderMeadConfig, NelderMeadStrategy
+from .spsa import SPSAConfig, SPSAStrategy
+
+__all__ = ["DEFAULT_STRATEGY", "STRATEGIES", "BayesConfig", "LevelMonitor", "MonitorConfig",
+           "NelderMeadConfig", "PeerConfig", "PeerStrategy", "SPSAConfig", "Strategy",
+           "make_strategy", "strategy_config"]
+
+#: name -> (class, config class)
+STRATEGIES: dict[str, tuple[type, type]] = {
+    "dfp": (DFPOptimiser, DFPConfig),
+    "bayes": (BayesStrategy, BayesConfig),
+    "nelder_mead": (NelderMeadStrategy, NelderMeadConfig),
+    "spsa": (SPSAStrategy, SPSAConfig),
+}
+
+DEFAULT_STRATEGY = "dfp"
+
+#: Any of the strategy classes (they share the calling convention).
+Strategy = DFPOptimiser | PeerStrategy
+
+#: Fields every config class has, which the caller may set for any strategy.
+COMMON_FIELDS = ("scale_s", "initial_step", "max_step", "noise_sigma")
+
+
+def strategy_config(name: str, config=None, **common):
+    """The config of strategy ``name``: ``config`` if it is of that
+    strategy's type, else its defaults; ``common`` overrides any of
+    :data:`COMMON_FIELDS` (e.g. the controller's ``scale_s`` for every
+    strategy). ValueError for an unknown name or field."""
+    cls, cfg_cls = _lookup(name)
+    bad = set(common) - set(COMMON_FIELDS)
+    if bad:
+        raise ValueError(f"not a common strategy field: {', '.join(sorted(bad))}")
+    cfg = config if isinstance(config, cfg_cls) else cfg_cls()
+    common = {k: v for k, v in common.items() if v is not None}
+    return dataclasses.replace(cfg, **common) if common else cfg
+
+
+def make_strategy(name: str, start: Sequence[float], bounds, noise: float | None = None,
+                  mode: SearchMode = SearchMode.TWO_D, config=None, **common) -> Strategy:
+    """A strategy by name: ``start`` [t_p, t_b] [s], ``bounds`` (``lo``/``hi``
+    [s]), ``noise`` [W] the prior standard deviation of one measurement
+    (None: the config's), ``config`` the strategy's own config (ignored when
+    of another strategy's type), ``common`` overrides as
+    :func:`strategy_config`."""
+    cls, _ = _lookup(name)
+    if noise is not None:
+        common["noise_sigma"] = float(noise)
+    return cls(start, bounds, strategy_config(name, config, **common), mode)
+
+
+def _lookup(name: str) -> tuple[type, type]:
+    try:
+        return STRATEGIES[name]
+    except KeyError:
+        raise ValueError(f"unknown strategy {name!r}; choose one of "
+                         f"{', '.join(sorted(STRATEGIES))}") from None
