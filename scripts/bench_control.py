@@ -37,9 +37,21 @@ For each scenario and each of the eight channels (cylinder x stop):
   (offline, same plant and operating point) and against the table alone
   (a second ECU, same seed, in TABLE_ONLY mode, same sequence).
 
-Usage: ``scripts/bench_control.py [--out FILE.json] [--quick] [--seed N]``.
-The JSON holds per scenario ``median_cycles_to_converge`` and
-``energy_reduction_vs_uncontrolled`` (plus the per-channel details).
+* ``mean_over_best`` per scenario, ``{"opening": x, "closing": y}``: the
+  median over the channels of the mean true energy over the scenario
+  divided by that channel's ``W_best`` (what the injector pays while the
+  controller finds and holds the optimum; 1.0 is the limit). Per channel
+  also ``w_over_best``, the energy of every cycle over ``W_best``.
+
+Usage: ``scripts/bench_control.py [--out FILE.json] [--quick] [--seed N]
+[--strategy NAME]`` (``NAME`` of ``controller.strategies.STRATEGIES``).
+The JSON holds per scenario ``median_cycles_to_converge``,
+``energy_reduction_vs_uncontrolled``, ``energy_reduction_vs_table_only``,
+``mean_over_best`` (plus the per-channel details).
+
+As a library (``scripts/bench_optimisers.py``): :func:`make_ecus`,
+:func:`references`, :func:`run_sequence` and :func:`score_all`, for any
+number of cylinders drawn from the scatter.
 """
 
 from __future__ import annotations
@@ -49,12 +61,13 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from ecu_emulator.controller.calibration import SearchSpace, ripple_quadrature, search
+from ecu_emulator.controller.strategies import DEFAULT_STRATEGY, STRATEGIES
 from ecu_emulator.ecu import Ecu, EcuConfig, ThermalModel
 from ecu_emulator.ecu_types import ControlMode, CycleReport, OperatingPointCommand
 from ecu_emulator.plant import OperatingPoint
@@ -78,9 +91,13 @@ class Phase:
     ramp: bool = False
 
 
-def phases(quick: bool) -> list[Phase]:
-    """The scenario sequence (settling phases are not scored)."""
-    n, settle = (25, 40) if quick else (40, 60)
+def phases(quick: bool, n: int | None = None, settle: int | None = None) -> list[Phase]:
+    """The scenario sequence (settling phases are not scored). ``n``,
+    ``settle``: cycles of each scored step and of each settling phase
+    (default 40/60, 25/40 quick); the warm-up ramp keeps its 280 cycles."""
+    n_d, settle_d = (25, 40) if quick else (40, 60)
+    n = n_d if n is None else int(n)
+    settle = settle_d if settle is None else int(settle)
     warm = (20.0, 60.0, 100.0) if quick else tuple(float(t) for t in range(20, 101, 10))
     t0 = DEFAULT_OP.coil_temp_C
     return [
@@ -231,6 +248,8 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                 "reduction_vs_table_only": float(np.mean(wt) / np.mean(w)),
                 "impact_velocity_m_s": v_imp, "rebound_height_m": reb,
                 "within_after_first": _stay_fraction(w, 1.1 * w_best),
+                "mean_over_best": float(np.mean(w) / np.mean(w_best)),
+                "w_over_best": [round(float(v), 4) for v in w / w_best],
             })
     firsts = [c for ch in channels for c in ch["cycles_to_converge"]]
     never = sum(1 for c in firsts if c is None)
@@ -260,6 +279,9 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                                      if ch["stop"] == stop]) /
                             np.mean([ch["w_mean"] for ch in channels if ch["stop"] == stop]))
                 for stop in STOPS},
+            "mean_over_best": {
+                stop: float(np.median([ch["mean_over_best"] for ch in channels
+                                       if ch["stop"] == stop])) for stop in STOPS},
             "n_cycles": n, "n_convergence_episodes": len(firsts),
             "cycles_to_converge_all": firsts, "max_cycles_to_converge": max(finite, default=None),
             "channels": channels}
@@ -289,7 +311,7 @@ def print_tables(results: dict) -> None:
                         f"1.1 W_best, energy x{red['opening']:.0f} (open) / x{red['closing']:.0f} "
                         f"(close) below no brake")
         for col in ("cyl", "stop", "to 1.1 W_best", "to 2 W_best", "to 90 %", "W_best", "W first",
-                    "W mean", "final/best", "x below no brake", "x below table",
+                    "W mean", "mean/best", "final/best", "x below no brake", "x below table",
                     "v_impact [m/s]", "rebound [um]"):
             t.add_column(col, justify="right")
         for ch in res["channels"]:
@@ -301,10 +323,58 @@ def print_tables(results: dict) -> None:
                     f"med {np.median([c if c is not None else 999 for c in v]):.0f} of {len(v)}")
             t.add_row(str(ch["cylinder"]), ch["stop"], fmt(cyc), fmt(ch["cycles_to_2_best"]),
                       fmt(cs), f"{ch['w_best']:.1e}", f"{ch['w_first']:.1e}",
-                      f"{ch['w_mean']:.1e}", f"{ch['final_over_best']:.1f}",
+                      f"{ch['w_mean']:.1e}", f"{ch['mean_over_best']:.1f}",
+                      f"{ch['final_over_best']:.1f}",
                       f"{ch['reduction_vs_no_brake']:.0f}", f"{ch['reduction_vs_table_only']:.1f}",
                       f"{ch['impact_velocity_m_s']:.3f}", f"{ch['rebound_height_m'] * 1e6:.1f}")
         con.print(t)
+
+
+def make_ecus(seed: int, strategy: str = DEFAULT_STRATEGY, n_cylinders: int = 4
+              ) -> tuple[Ecu, Ecu]:
+    """The closed-loop ECU (``strategy``) and its TABLE_ONLY twin, same seed
+    (same plants drawn from the scatter, same noise), ``n_cylinders``
+    injectors fired in order 1..n."""
+    order = (1, 3, 4, 2) if n_cylinders == 4 else tuple(range(1, n_cylinders + 1))
+    cfg = EcuConfig(thermal=ThermalModel(mode="ramp", ramp_K_per_s=8.0),
+                    n_cylinders=n_cylinders, firing_order=order)
+    ecu = Ecu(cfg, seed=seed, strategy=strategy)
+    table_ecu = Ecu(replace(cfg, mode=ControlMode.TABLE_ONLY), seed=seed)
+    return ecu, table_ecu
+
+
+def references(ecu: Ecu, seq: list[Phase], space: SearchSpace | None = None,
+               cache: Path | None = None) -> dict[str, dict[int, list[Best]]]:
+    """Offline references of every counted phase (see :func:`offline_references`).
+
+    ``cache``: a JSON file keyed by the ECU's seed, its cylinders and the
+    phases' operating points; found there, the (expensive, strategy-free)
+    dense searches are not repeated, and new ones are added to it."""
+    space = space or SearchSpace()
+    key = json.dumps([ecu.seed, ecu.n_cylinders, repr(space),
+                      [(ph.name, ph.u_V, ph.p_bar, ph.best_temps_C) for ph in seq if ph.counted]])
+    store = {}
+    if cache is not None and cache.is_file():
+        try:
+            store = json.loads(cache.read_text())
+        except (OSError, ValueError):
+            store = {}
+    if key in store:
+        return {ph: {int(c): [Best(**b) for b in refs] for c, refs in by_c.items()}
+                for ph, by_c in store[key].items()}
+    out = {ph.name: offline_references(ecu, ph, space) for ph in seq if ph.counted}
+    if cache is not None:
+        store[key] = {ph: {c: [vars(b) for b in refs] for c, refs in by_c.items()}
+                      for ph, by_c in out.items()}
+        cache.write_text(json.dumps(store))
+    return out
+
+
+def score_all(seq: list[Phase], recs: dict[str, Record], trecs: dict[str, Record],
+              refs: dict[str, dict[int, list[Best]]]) -> dict[str, dict]:
+    """:func:`score` of every counted phase, by name."""
+    return {ph.name: score(ph, recs[ph.name], trecs[ph.name], refs[ph.name])
+            for ph in seq if ph.counted}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -312,27 +382,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     ap.add_argument("--quick", action="store_true", help="shorter phases, 3 warm-up references")
     ap.add_argument("--seed", type=int, default=0, help="ECU seed (scatter and noise)")
+    ap.add_argument("--strategy", choices=sorted(STRATEGIES), default=DEFAULT_STRATEGY,
+                    help="search strategy of the optimisers (default %(default)s)")
+    ap.add_argument("--refs-cache", type=Path, default=None, metavar="FILE.json",
+                    help="reuse / store the offline references here (they do not depend "
+                         "on the strategy)")
     ns = ap.parse_args(argv)
     if ns.out is not None and not ns.out.parent.is_dir():
         print(f"bench_control: cannot write {ns.out}: no directory {ns.out.parent}", file=sys.stderr)
         return 2
     t_start = time.perf_counter()
     seq = phases(ns.quick)
-    cfg = EcuConfig(thermal=ThermalModel(mode="ramp", ramp_K_per_s=8.0))
-    ecu = Ecu(cfg, seed=ns.seed)
-    table_ecu = Ecu(EcuConfig(thermal=cfg.thermal, mode=ControlMode.TABLE_ONLY), seed=ns.seed)
-    space = SearchSpace()
+    ecu, table_ecu = make_ecus(ns.seed, ns.strategy)
     print("offline references (dense search per cylinder) ...", flush=True)
-    refs = {ph.name: offline_references(ecu, ph, space) for ph in seq if ph.counted}
+    refs = references(ecu, seq, cache=ns.refs_cache)
     print(f"  done in {time.perf_counter() - t_start:.0f} s", flush=True)
-    print("closed loop (CLOSED_LOOP_2D) ...", flush=True)
+    print(f"closed loop (CLOSED_LOOP_2D, strategy {ns.strategy}) ...", flush=True)
     recs = run_sequence(ecu, seq)
     print("table only (TABLE_ONLY, same seed) ...", flush=True)
     trecs = run_sequence(table_ecu, seq)
-    results = {"seed": ns.seed, "quick": ns.quick, "scenarios": {}}
-    for ph in seq:
-        if ph.counted:
-            results["scenarios"][ph.name] = score(ph, recs[ph.name], trecs[ph.name], refs[ph.name])
+    results = {"seed": ns.seed, "quick": ns.quick, "strategy": ns.strategy,
+               "scenarios": score_all(seq, recs, trecs, refs)}
     results["n_learned"] = {c.cylinder: c.n_learned for c in ecu.controllers}
     results["runtime_s"] = time.perf_counter() - t_start
     print_tables(results)
@@ -341,6 +411,7 @@ def main(argv: list[str] | None = None) -> int:
                    "median_cycles_to_90pct_reduction": v["median_cycles_to_90pct_reduction"],
                    "energy_reduction_vs_uncontrolled": v["energy_reduction_vs_uncontrolled"],
                    "energy_reduction_vs_table_only": v["energy_reduction_vs_table_only"],
+                   "mean_over_best": v["mean_over_best"],
                    "w_first_over_no_brake": v["w_first_over_no_brake"]}
                for k, v in results["scenarios"].items()}
     print(json.dumps(summary, indent=1))

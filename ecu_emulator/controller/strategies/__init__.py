@@ -28,7 +28,7 @@ from typing import Sequence
 from ..dfp import DFPConfig, DFPOptimiser, SearchMode
 from .base import PeerConfig, PeerStrategy
 from .bayes import BayesConfig, BayesStrategy
-from .monitor import LevelMonitor, MonitorConfig
+from ..monitor import LevelMonitor, MonitorConfig
 from .nelder_mead import NelderMeadConfig, NelderMeadStrategy
 from .spsa import SPSAConfig, SPSAStrategy
 

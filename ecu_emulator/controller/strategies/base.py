@@ -21,7 +21,7 @@ and ``reset(y0, mode)``, ``set_mode``, ``set_bounds``, ``translate``,
 peer only writes its search as a generator (``w = yield u`` per cycle, in
 scaled units ``u``), which returns the point to hold when it has converged.
 The base class then holds that point and watches its energy with a CUSUM
-(:class:`~.monitor.LevelMonitor`); an alarm restarts the search from the
+(:class:`~ecu_emulator.controller.monitor.LevelMonitor`); an alarm restarts the search from the
 held point with the small ``recheck_step`` (counted in ``n_reinit``).
 
 Coordinates: internally ``u = (y + offset) / scale_s`` where ``offset`` [s]
@@ -40,7 +40,7 @@ from typing import Generator, Sequence
 import numpy as np
 
 from ..dfp import DFPSnapshot, OptimiserState, PatternBounds, SearchMode
-from .monitor import LevelMonitor, MonitorConfig
+from ..monitor import LevelMonitor, MonitorConfig
 
 __all__ = ["PeerConfig", "PeerStrategy", "Search"]
 
@@ -67,7 +67,7 @@ class PeerConfig:
       unknown; the hold's monitor estimates it).
     - ``best_smoothing``: repeated measurements of the held point are
       averaged exponentially with this weight.
-    - ``monitor``: the hold's CUSUM (:class:`~.monitor.MonitorConfig`).
+    - ``monitor``: the hold's CUSUM (:class:`~ecu_emulator.controller.monitor.MonitorConfig`).
     - ``seed``: of the strategy's own random numbers (SPSA's perturbations).
     """
 

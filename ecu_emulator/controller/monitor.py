@@ -5,7 +5,7 @@ the plant or the operating point moves under it; probing again without
 such a change costs energy and gains nothing. :class:`LevelMonitor` is a
 one-sided CUSUM (Page's test) on ``log W`` against the held level:
 
-* the first ``n_learn`` measurements give the level ``mu0`` (median) and
+* the first ``n_learn`` (6) measurements give the level ``mu0`` (median) and
   the noise ``sigma`` (1.4826 x median absolute deviation, at least
   ``sigma_floor``), both in log units;
 * afterwards each measurement adds ``min((log W - mu0) / sigma - k, clip)``
@@ -38,7 +38,7 @@ class MonitorConfig:
     from four samples would be luck.
     """
 
-    n_learn: int = 4
+    n_learn: int = 6
     k: float = 0.5
     h: float = 5.0
     clip: float = 2.5
