@@ -129,7 +129,8 @@ class Best:
     y_best_us: dict[str, tuple[float, float]]
 
 
-def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace) -> dict[int, list[Best]]:
+def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace,
+                       cylinders: list[int] | None = None) -> dict[int, list[Best]]:
     """Per cylinder (1-based): Best at each of the phase's temperatures.
 
     The energies are expectations over the ECU's rail-pressure ripple (a
@@ -140,7 +141,7 @@ def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace) -> dict[int, 
     ripple moves by about 5 us; no fixed pattern achieves it on average.)"""
     ripple = ripple_quadrature(ecu.config.gas_ripple_rel)
     out: dict[int, list[Best]] = {}
-    for c in range(1, ecu.n_cylinders + 1):
+    for c in cylinders or range(1, ecu.n_cylinders + 1):
         refs = []
         for temp in phase.best_temps_C:
             op = OperatingPoint(phase.u_V, phase.p_bar, temp)
@@ -343,30 +344,41 @@ def make_ecus(seed: int, strategy: str = DEFAULT_STRATEGY, n_cylinders: int = 4
     return ecu, table_ecu
 
 
+def ref_key(ecu: Ecu, cylinder: int, phase: Phase, space: SearchSpace) -> str:
+    """Cache key of one cylinder's references in one phase: its plant, the
+    ripple, the search space and the phase's operating points (not the seed
+    or the number of cylinders: the same injector has the same optimum)."""
+    return json.dumps([repr(ecu.plants[cylinder - 1]), ecu.config.gas_ripple_rel, repr(space),
+                       phase.u_V, phase.p_bar, list(phase.best_temps_C)])
+
+
 def references(ecu: Ecu, seq: list[Phase], space: SearchSpace | None = None,
                cache: Path | None = None) -> dict[str, dict[int, list[Best]]]:
     """Offline references of every counted phase (see :func:`offline_references`).
 
-    ``cache``: a JSON file keyed by the ECU's seed, its cylinders and the
-    phases' operating points; found there, the (expensive, strategy-free)
-    dense searches are not repeated, and new ones are added to it."""
+    ``cache``: a JSON file of references per injector and phase
+    (:func:`ref_key`); those found there are not searched again (the dense
+    searches are expensive and do not depend on the strategy), new ones are
+    added."""
     space = space or SearchSpace()
-    key = json.dumps([ecu.seed, ecu.n_cylinders, repr(space),
-                      [(ph.name, ph.u_V, ph.p_bar, ph.best_temps_C) for ph in seq if ph.counted]])
-    store = {}
+    store: dict = {}
     if cache is not None and cache.is_file():
         try:
             store = json.loads(cache.read_text())
         except (OSError, ValueError):
             store = {}
-    if key in store:
-        return {ph: {int(c): [Best(**b) for b in refs] for c, refs in by_c.items()}
-                for ph, by_c in store[key].items()}
-    out = {ph.name: offline_references(ecu, ph, space) for ph in seq if ph.counted}
-    if cache is not None:
-        store[key] = {ph: {c: [vars(b) for b in refs] for c, refs in by_c.items()}
-                      for ph, by_c in out.items()}
-        cache.write_text(json.dumps(store))
+    out = {}
+    for ph in seq:
+        if not ph.counted:
+            continue
+        keys = {c: ref_key(ecu, c, ph, space) for c in range(1, ecu.n_cylinders + 1)}
+        missing = [c for c, k in keys.items() if k not in store]
+        if missing:
+            found = offline_references(ecu, ph, space, missing)
+            store.update({keys[c]: [vars(b) for b in refs] for c, refs in found.items()})
+            if cache is not None:   # after every phase: an interrupted run keeps its searches
+                cache.write_text(json.dumps(store))
+        out[ph.name] = {c: [Best(**b) for b in store[k]] for c, k in keys.items()}
     return out
 
 

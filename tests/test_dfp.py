@@ -443,3 +443,39 @@ def test_translate_keeps_the_absolute_patterns(cycles):
         a.tell(quad(ya))
         b.tell(quad(yb + delta))
     assert b.best_y + delta == pytest.approx(a.best_y, abs=1e-12)
+
+
+# ---------------------------------------------------------- cheap probing
+
+@pytest.mark.parametrize("sigma, expected", [(0.5, (1.0, math.sqrt(2.0))), (0.02, (0.5, 0.5))])
+def test_fd_step_follows_curvature_and_noise(sigma, expected):
+    """h = 2 sqrt(sigma / W''): on the bowl (W'' = 2, 1 per unit^2) with a
+    known noise the steps after the first central gradient are exactly
+    that, within the range 0.5-2x fd_step."""
+    opt = DFPOptimiser(Y0, BOX, DFPConfig(noise_sigma=sigma))
+    assert opt.snapshot().fd_step == (1.0, 1.0)
+    for _ in range(5):                        # base point + four probes
+        opt.tell(quad(opt.ask()))
+    assert opt.snapshot().fd_step == pytest.approx(expected, rel=1e-6)
+    steps = DFPOptimiser(Y0, BOX, DFPConfig(noise_sigma=sigma, fd_adaptive=False))
+    for _ in range(5):
+        steps.tell(quad(steps.ask()))
+    assert steps.snapshot().fd_step == (1.0, 1.0)
+
+
+def test_cusum_hold_never_probes_without_a_change_and_rechecks_after_one():
+    rng = np.random.default_rng(3)
+    opt = DFPOptimiser(Y0, BOX)
+    drive(opt, quad, 40)
+    assert opt.state is OptimiserState.CONVERGED
+    best = opt.best_y.copy()
+    for _ in range(300):                      # noisy but unchanged: no probe at all
+        y = opt.ask()
+        assert np.array_equal(y, best)
+        opt.tell(quad(y) * (1 + 0.05 * rng.standard_normal()))
+    periodic = DFPOptimiser(Y0, BOX, DFPConfig(hold_detection="periodic"))
+    drive(periodic, quad, 340)
+    assert periodic.n_measurements == 340
+    for _ in range(3):                        # the level rises 2x: a recheck within 3
+        opt.tell(2.0 * quad(opt.ask()))
+    assert opt.state is OptimiserState.RECHECK

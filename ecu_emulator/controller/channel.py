@@ -55,6 +55,7 @@ All state lives in the objects; nothing is module-level mutable.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -74,6 +75,8 @@ from .strategies import STRATEGIES, Strategy, make_strategy
 from .lookup_table import LookupTable, Stop
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
                        TemperatureObserver, TemperatureObserverConfig, motion_onset)
+
+log = logging.getLogger(__name__)
 
 __all__ = ["BaseTable", "ChannelConfig", "ChannelMeasurement", "CylinderController",
            "SafeLimits", "STOPS", "default_table_path"]
@@ -311,6 +314,13 @@ class ChannelConfig:
       corrected: the brake it places keeps every later onset unclean
       (found at 10 V with a hot coil: the closing brake re-caught the
       needle for 150 cycles, W at the no-brake level).
+    - ``first_event_brake``: the very first event fires the table's brakes
+      at the nominal onsets (True) instead of no brake (False). The table
+      places the brakes ~250 us (opening) / ~170 us (closing) after the
+      onsets, so the first event still shows both onsets cleanly unless a
+      cylinder's onset is far off the nominal one; then the onset probes
+      above fire that stop without a brake (logged with the reason). Without
+      a brake the first event costs W_no_brake, some 100-1000x the best.
     """
 
     dfp_open: DFPConfig = field(default_factory=_dfp_tuned)
@@ -328,6 +338,7 @@ class ChannelConfig:
     onset_clearance_s: float = 20e-6
     onset_probe_after: int = 3
     onset_learning: float = 0.2
+    first_event_brake: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.learn_fraction <= 1.0:
@@ -486,13 +497,15 @@ class CylinderController:
         self._asked = False
         if self._manual is not None and not self._frozen:
             pat = self._manual
-        elif self._n_events == 0 or self._mode is ControlMode.OFF:
-            # No brake pulse before the first event: the table positions the
-            # brake after the motion onset, which is not observed yet, and a
-            # cylinder's coil-resistance scatter moves the onset by +-70 us,
-            # enough to put a brake where it stops the needle short of the
-            # pole (worse than bouncing). The first event is a measurement.
+        elif self._mode is ControlMode.OFF or (self._n_events == 0 and
+                                                 not self.config.first_event_brake):
+            # No brake pulse (OFF, or a first event kept as a pure onset
+            # measurement, see ChannelConfig.first_event_brake).
             pat = PulsePatternUs(self.limits.t_p_o[0] / US, 0.0, self.limits.t_p_c[0] / US, 0.0)
+        elif self._n_events == 0:
+            # The table's brakes at the nominal onsets: the onsets are seen
+            # behind them (see ChannelConfig.first_event_brake).
+            pat = _pattern_us(self._table_start("opening"), self._table_start("closing"))
         elif self._frozen or self._mode is ControlMode.TABLE_ONLY:
             yo, yc = self._table_start("opening"), self._table_start("closing")
             pat = self._onset_probes(_pattern_us(yo, yc))
@@ -523,6 +536,9 @@ class CylinderController:
             st.probing = n > 0 and st.n_unclean >= n
             if st.probing:
                 st.n_probes += 1
+                log.info("cyl%d %s: fired without a brake to observe the motion onset "
+                         "(%d events in a row without a clean onset behind the brake)",
+                         self.cylinder, name, st.n_unclean)
                 if name == "opening":
                     pat = PulsePatternUs(self.limits.t_p_o[0] / US, 0.0, pat.t_p_c_us, pat.t_b_c_us)
                 else:

@@ -42,7 +42,9 @@ Algorithm (paper section 5.2, in scaled coordinates):
   (``RECHECK``, 2 or 4 probes of +-``fd_step``) and restarts with ``C = I``
   only if that gradient is significant (above epsilon and above the FD noise
   estimated from the held measurements). Rechecks that gain nothing double
-  the interval (back-off up to ``recheck_interval_max``).
+  the interval (back-off up to ``recheck_interval_max``). That is
+  ``hold_detection="periodic"``; the default ``"cusum"`` rechecks only when
+  a CUSUM on the held energy detects a rise of its level.
 
 Convergence (any of): projected |grad| < ``epsilon``; |grad| * fd_step <
 ``epsilon_rel`` * best_W; |grad| within ``noise_sigmas`` of its FD noise; a
@@ -90,11 +92,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
+
+from .monitor import LevelMonitor, MonitorConfig
 
 __all__ = (
     "DFPConfig", "DFPOptimiser", "DFPSnapshot", "DFPTrace", "OptimiserState",
@@ -334,6 +338,28 @@ class DFPConfig:
     * ``best_smoothing`` [1]: repeated measurements of the best point are
       averaged exponentially with this weight, so one lucky low reading does
       not stay "best" for ever.
+    * ``fd_adaptive``, ``fd_step_range`` [1]: size each coordinate's
+      finite-difference step from the curvature ``W''`` its last central
+      difference measured and the measured noise ``sigma``,
+      ``h = 2 sqrt(sigma / W'')`` (the energy change over the step,
+      ``W'' h^2 / 2``, is then twice the noise: smaller steps measure
+      noise, larger ones cost energy and bias), kept within
+      ``fd_step_range`` times ``fd_step``; ``fd_step`` while either is
+      unknown. The step and the noise estimate carry over a reset (they
+      belong to the measurement chain and the landscape's shape, not to one
+      operating point).
+    * ``hold_detection``: ``"cusum"`` (default): the hold never probes on a
+      timer; a CUSUM on log W against the held level
+      (:class:`~ecu_emulator.controller.monitor.LevelMonitor`, tuned by
+      ``monitor``) starts a recheck only when the level rose, or when the
+      level it learnt over its first measurements exceeds ``drift_factor``
+      times the energy at convergence, plus once per convergence when that
+      level is learnt (a confirmation: a convergence judged on a spiked
+      reading is caught there). A probe at the optimum costs energy and,
+      without a change, gains nothing.
+      ``"periodic"``: the rechecks every ``recheck_interval`` cycles with
+      back-off and the median drift test (``drift_factor``,
+      ``hold_window``) described above.
     """
 
     scale_s: tuple[float, float] = (10e-6, 10e-6)
@@ -363,6 +389,10 @@ class DFPConfig:
     drift_factor: float = 1.5
     hold_window: int = 3
     best_smoothing: float = 0.3
+    hold_detection: str = "cusum"
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    fd_adaptive: bool = True
+    fd_step_range: tuple[float, float] = (0.5, 2.0)
 
     def __post_init__(self) -> None:
         if len(self.scale_s) != 2 or min(self.scale_s) <= 0:
@@ -383,6 +413,9 @@ class DFPConfig:
             raise ValueError("recheck_interval and hold_window must be >= 1")
         if not 0.0 < self.best_smoothing <= 1.0:
             raise ValueError("best_smoothing must be in (0, 1]")
+        if self.hold_detection not in ("cusum", "periodic"):
+            raise ValueError(f"hold_detection must be 'cusum' or 'periodic', "
+                             f"not {self.hold_detection!r}")
 
 
 @dataclass(frozen=True)
@@ -417,6 +450,7 @@ class DFPSnapshot:
     n_clipped: int
     n_stale: int
     noise_sigma: float
+    fd_step: tuple[float, float] = (0.0, 0.0)   #: FD step per coordinate [unit] (0: none)
 
     def as_dict(self) -> dict:
         """Plain-type dict (enums by value), e.g. for JSON reports."""
@@ -618,6 +652,7 @@ class DFPOptimiser:
         self.n_stale = 0
         self._asked = False
         self._stale_pending = False
+        self._monitor = LevelMonitor(self._cfg.monitor)
         self.reset(y0)
 
     # ---------------------------------------------------------------- public
@@ -730,13 +765,17 @@ class DFPOptimiser:
         self._W_start = math.nan
         # |W_k - W_{k-1}| of consecutive held measurements (same pattern):
         # their median estimates the noise, robust to spikes and level steps.
-        self._noise_diffs: deque[float] = deque(maxlen=64)
+        # With fd_adaptive they and the FD steps outlive a reset.
+        if not (self._cfg.fd_adaptive and hasattr(self, "_noise_diffs")):
+            self._noise_diffs: deque[float] = deque(maxlen=64)
+            self._fd_h = np.full(2, float(self._cfg.fd_step))
         self._hold_last: float | None = None
         self._iteration = 0
         self._passes = 0
         self._hold_count = 0
         self._hold_window: deque[float] = deque(maxlen=self._cfg.hold_window)
         self._hold_ref = math.inf
+        self._hold_confirmed = False
         self._recheck_every = self._cfg.recheck_interval
         self._recheck_ref: float | None = None   # best_W when the running recheck began
         self._g = np.zeros(2)
@@ -822,7 +861,8 @@ class DFPOptimiser:
             n_takebacks=self.n_takebacks, n_probe_repeats=self.n_probe_repeats,
             n_reinit=self.n_reinit, n_converged=self.n_converged,
             n_update_skips=self.n_update_skips, n_clipped=self.n_clipped,
-            n_stale=self.n_stale, noise_sigma=self.noise_estimate())
+            n_stale=self.n_stale, noise_sigma=self.noise_estimate(),
+            fd_step=(float(self._fd_h[0]), float(self._fd_h[1])))
 
     # ------------------------------------------------------------- helpers
 
@@ -908,9 +948,9 @@ class DFPOptimiser:
         probes around ``self._z``; the probes stay inside the box (one-sided
         or shortened next to a bound)."""
         self._state = state
-        h = self._cfg.fd_step
         probes: list[_Probe] = []
         for i in self._active():
+            h = float(self._fd_h[i])
             up = min(h, self._hi[i] - self._z[i])
             dn = min(h, self._z[i] - self._lo[i])
             # A recheck always uses central differences: a forward gradient's
@@ -986,9 +1026,22 @@ class DFPOptimiser:
                 # Three-point formula for unequal steps (exact on quadratics);
                 # equals (f+ - f-) / 2h for equal steps.
                 g[i] = (hm * hm * (fp - f0) + hp * hp * (f0 - fm)) / (hp * hm * (hp + hm))
+                self._adapt_fd_step(i, 2.0 * (hm * (fp - f0) + hp * (fm - f0)) /
+                                    (hp * hm * (hp + hm)))
             else:
                 g[i] = (prs[0].value - f0) / prs[0].offset
         return g
+
+    def _adapt_fd_step(self, i: int, curvature: float) -> None:
+        """Next FD step of coordinate ``i`` from its measured curvature
+        [W/unit^2] and the noise (see DFPConfig.fd_adaptive)."""
+        cfg = self._cfg
+        sigma = self.noise_estimate()
+        if not cfg.fd_adaptive or not (sigma > 0 and curvature > 0 and math.isfinite(curvature)):
+            return
+        lo, hi = cfg.fd_step_range
+        h = 2.0 * math.sqrt(sigma / curvature)
+        self._fd_h[i] = min(max(h, lo * cfg.fd_step), hi * cfg.fd_step)
 
     def _projected(self, g: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Gradient with components zeroed where descent would leave the box."""
@@ -1020,14 +1073,15 @@ class DFPOptimiser:
         gn = float(np.linalg.norm(self._projected(g, self._z)))
         if gn < factor * cfg.epsilon:
             return True
+        h = float(np.mean(self._fd_h[self._active()])) if self._active().size else cfg.fd_step
         if (math.isfinite(self._best_f) and cfg.epsilon_rel > 0 and
-                gn * cfg.fd_step < factor * cfg.epsilon_rel * self._best_f):
+                gn * h < factor * cfg.epsilon_rel * self._best_f):
             return True
         n_act = max(self._active().size, 1)
         sigma = self.noise_estimate()
         central = cfg.fd_scheme == "central" or self._state is OptimiserState.RECHECK
         per = math.sqrt(n_act / 2.0) if central else math.sqrt(2.0 * n_act)
-        return sigma > 0 and gn < cfg.noise_sigmas * sigma * per / cfg.fd_step
+        return sigma > 0 and gn < cfg.noise_sigmas * sigma * per / h
 
     def _finish_gradient(self) -> None:
         g = self._gradient_from_probes()
@@ -1258,9 +1312,11 @@ class DFPOptimiser:
         if not keep_ref:
             self.n_converged += 1
             self._hold_ref = self._best_f
+            self._hold_confirmed = False
         self._state = OptimiserState.CONVERGED
         self._hold_count = 0
         self._hold_window.clear()
+        self._monitor.reset()
         self._z = self._best_z.copy()
         self._f = self._best_f if math.isfinite(self._best_f) else None
         self._req = _Request(self._best_z.copy(), _Kind.HOLD)
@@ -1273,10 +1329,36 @@ class DFPOptimiser:
         self._hold_window.append(W)
         self._hold_count += 1
         cfg = self._cfg
-        drift = (len(self._hold_window) == self._hold_window.maxlen and
-                 float(np.median(self._hold_window)) >
-                 cfg.drift_factor * self._hold_ref +
-                 max(cfg.spike_floor, cfg.noise_sigmas * self.noise_estimate()))
+        if cfg.hold_detection == "cusum":
+            # No periodic rechecks: probe again only when the held level rose,
+            # or when the level learnt in the hold lies well above the energy
+            # the convergence was judged on (a lucky or dropped-out reading).
+            learning = self._monitor.learning
+            drift = self._monitor.update(W)
+            if learning and not self._monitor.learning:
+                drift = self._monitor.level() > cfg.drift_factor * self._hold_ref
+                # The learnt level (median of the hold's first readings) is
+                # the held point's energy; the smoothed best may still carry
+                # the reading the convergence was judged on.
+                self._best_f = self._monitor.level()
+                if not drift and not self._hold_confirmed:
+                    # One central-gradient check per convergence, against the
+                    # level the hold just learnt: a convergence judged on a
+                    # spiked or lucky reading is caught here, once.
+                    self._hold_confirmed = True
+                    self._recheck_ref = self._best_f
+                    self._z = self._best_z.copy()
+                    self._f = self._best_f
+                    self._start_gradient(OptimiserState.RECHECK)
+                    return
+            if not drift:
+                self._req = _Request(self._best_z.copy(), _Kind.HOLD)
+                return
+        else:
+            drift = (len(self._hold_window) == self._hold_window.maxlen and
+                     float(np.median(self._hold_window)) >
+                     cfg.drift_factor * self._hold_ref +
+                     max(cfg.spike_floor, cfg.noise_sigmas * self.noise_estimate()))
         if drift:
             # Confirmed by the median: the level moved, accept it as the
             # best point's energy before probing.
