@@ -102,14 +102,14 @@ def test_shipped_table_loads_and_is_finite():
 
 # ------------------------------------------------------------ controller logic
 
-def test_first_event_fires_the_table_at_the_nominal_onsets_then_the_table():
-    c = CylinderController(1, small_table(), LIMITS, OP)
-    p0 = c.next_pattern()
+def test_first_event_fires_no_brake_or_the_table_then_the_table():
+    braked = CylinderController(1, small_table(), LIMITS, OP,
+                                config=ChannelConfig(first_event_brake=True))
+    p0 = braked.next_pattern()
     assert (p0.t_p_o_us, p0.t_b_o_us) == pytest.approx((1450.0, 300.0))
     assert (p0.t_p_c_us, p0.t_b_c_us) == pytest.approx((980.0, 550.0))
-    quiet = CylinderController(1, small_table(), LIMITS, OP,
-                               config=ChannelConfig(first_event_brake=False))
-    p0 = quiet.next_pattern()
+    c = CylinderController(1, small_table(), LIMITS, OP)
+    p0 = c.next_pattern()
     assert p0.t_b_o_us == 0.0 and p0.t_b_c_us == 0.0
     c.tell_energies(5e-3, 1e-2)
     assert c.reinit_reason("opening") is ReinitReason.STARTUP

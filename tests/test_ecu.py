@@ -9,7 +9,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ecu_emulator.controller.channel import ChannelConfig
 from ecu_emulator.ecu import Ecu, EcuConfig, ScatterSpec
 from ecu_emulator.ecu_types import (ControlMode, CycleReport, OperatingPointCommand,
                                     OptimiserState, PulsePatternUs, ReinitReason,
@@ -41,8 +40,7 @@ def test_cycle_structure_firing_order_and_period(warm):
     assert len({(cr.pattern.t_p_o_us, cr.pattern.t_b_o_us) for cr in r.cylinders}) == 4
     assert r.status.mode is ControlMode.CLOSED_LOOP_2D and not r.status.safe_state
     first = reports[0]
-    # the first event is braked from the table (ChannelConfig.first_event_brake)
-    assert all(cr.pattern.t_b_o_us > 0 and cr.pattern.t_b_c_us > 0 for cr in first.cylinders)
+    assert all(cr.pattern.t_b_o_us == 0 and cr.pattern.t_b_c_us == 0 for cr in first.cylinders)
     assert any("startup" in d for d in first.decisions)
 
 
@@ -55,9 +53,8 @@ def test_scatter_is_seeded():
 
 def test_closed_loop_suppresses_bouncing_at_both_stops(warm):
     _, reports = warm
-    unbraked = Ecu(EcuConfig(channel=ChannelConfig(first_event_brake=False)), seed=3).step()
     for c in (1, 2, 3, 4):
-        first = cyl(unbraked, c)                              # no brake
+        first = cyl(reports[0], c)                            # no brake
         late = [cyl(r, c) for r in reports[-10:]]
         w_o = np.median([x.w_open_true for x in late])
         w_c = np.median([x.w_close_true for x in late])

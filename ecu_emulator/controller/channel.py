@@ -315,12 +315,16 @@ class ChannelConfig:
       (found at 10 V with a hot coil: the closing brake re-caught the
       needle for 150 cycles, W at the no-brake level).
     - ``first_event_brake``: the very first event fires the table's brakes
-      at the nominal onsets (True) instead of no brake (False). The table
-      places the brakes ~250 us (opening) / ~170 us (closing) after the
-      onsets, so the first event still shows both onsets cleanly unless a
-      cylinder's onset is far off the nominal one; then the onset probes
-      above fire that stop without a brake (logged with the reason). Without
-      a brake the first event costs W_no_brake, some 100-1000x the best.
+      at the nominal onsets (True) instead of no brake (False, the
+      default). Measured (scripts/bench_control.py --quick, seed 0): with
+      the brakes, the opening's first event costs 5e3-3e4x W_best, 5-60x
+      the energy of no brake at all (the coil-resistance scatter moves the
+      lift-off by up to +-70 us, which puts the table's brake where it
+      stops the needle short of the pole), and the closing's is better on
+      two cylinders, worse on one; the start's mean_over_best rose from
+      21 to 650 (opening). So the first event stays a measurement of the
+      onsets; each later stop fired without a brake to see its onset is
+      logged with the reason.
     """
 
     dfp_open: DFPConfig = field(default_factory=_dfp_tuned)
@@ -338,7 +342,7 @@ class ChannelConfig:
     onset_clearance_s: float = 20e-6
     onset_probe_after: int = 3
     onset_learning: float = 0.2
-    first_event_brake: bool = True
+    first_event_brake: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.learn_fraction <= 1.0:
@@ -501,6 +505,10 @@ class CylinderController:
                                                  not self.config.first_event_brake):
             # No brake pulse (OFF, or a first event kept as a pure onset
             # measurement, see ChannelConfig.first_event_brake).
+            if self._n_events == 0 and self._mode is not ControlMode.OFF:
+                log.info("cyl%d: first event fired without brakes to observe the motion "
+                         "onsets (no onset seen yet; a brake from the nominal onset can stop "
+                         "the needle short of the pole)", self.cylinder)
             pat = PulsePatternUs(self.limits.t_p_o[0] / US, 0.0, self.limits.t_p_c[0] / US, 0.0)
         elif self._n_events == 0:
             # The table's brakes at the nominal onsets: the onsets are seen
