@@ -23,7 +23,10 @@ Per strategy (JSON ``{"default": NAME, "strategies": {NAME: {...}}}``):
   by measurement 6;
 * ``min_reduction_vs_table_only`` and the per-scenario numbers.
 
-``default`` is the strategy with the lowest ``mean_over_best``. A table is
+``lowest`` is the strategy with the lowest ``mean_over_best``, ``default``
+the project's (``controller.strategies.DEFAULT_STRATEGY``), with
+``default_within_10pct`` (the issue's criterion: the default is the
+lowest or within 10 % of it) and ``fig11`` for the default. A table is
 printed and a plot of the energy over ``W_best`` against the cycle, per
 scenario and strategy (median over channels), written to ``--plot``
 (default ``results/bench_optimisers.png``).
@@ -118,7 +121,8 @@ def print_table(out: dict) -> None:
     from rich.table import Table
     p = out["parameters"]
     t = Table(title=f"search strategies on {p['injectors']} injectors (seed {p['seed']}, "
-                    f"{p['cycles']} cycles per step): default {out['default']}")
+                    f"{p['cycles']} cycles per step): lowest {out['lowest']}, default "
+                    f"{out['default']}{'' if out['default_within_10pct'] else ' NOT'} within 10 %")
     for col in ("strategy", "median cycles to 1.1 W_best", "mean/best (mean)", "mean/best (worst)",
                 "never converged", "within 1.1 W_best by meas. 6", "min x below table", "run [s]"):
         t.add_column(col, justify="right")
@@ -176,9 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         scen = bc.score_all(seq, bc.run_sequence(ecu, seq, log=False), trecs, refs)
         out["strategies"][name] = summarise(scen) | {"runtime_s": time.perf_counter() - t1}
         all_curves[name] = curves(scen)
-    out["default"] = min(out["strategies"], key=lambda k: out["strategies"][k]["mean_over_best"])
-    out["project_default"] = DEFAULT_STRATEGY
-    d = out["strategies"][out["default"]]
+    strat = out["strategies"]
+    out["lowest"] = min(strat, key=lambda k: strat[k]["mean_over_best"])
+    out["default"] = DEFAULT_STRATEGY if DEFAULT_STRATEGY in strat else out["lowest"]
+    out["default_within_10pct"] = (strat[out["default"]]["mean_over_best"] <=
+                                   1.1 * strat[out["lowest"]]["mean_over_best"])
+    d = strat[out["default"]]
     out["fig11"] = {"strategy": out["default"], "within_1.1_by_6": d["fig11_within_1.1_by_6"]}
     out["curves"] = all_curves
     out["runtime_s"] = time.perf_counter() - t0

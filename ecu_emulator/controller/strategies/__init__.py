@@ -16,8 +16,12 @@ Names (:data:`STRATEGIES`):
 - ``"nelder_mead"``: run-to-run simplex (Tsai, Koch & Saif 2008), :mod:`.nelder_mead`;
 - ``"spsa"``: simultaneous-perturbation stochastic approximation, :mod:`.spsa`.
 
-:data:`DEFAULT_STRATEGY` is the one ``scripts/bench_optimisers.py`` found
-best (lowest mean energy over the scenarios relative to the best achievable).
+:data:`DEFAULT_STRATEGY` stays the paper's DFP: on
+``scripts/bench_optimisers.py --injectors 8 --no-warmup --cycles 15
+--settle 20`` (seed 0, results/bench_optimisers.json) its mean
+``mean_over_best`` was 16.6 against 16.4 for Nelder-Mead (the lowest; 18.5
+Bayes, 26.7 SPSA), within the 10 % the issue allows; a full 20-injector run
+may change the order.
 """
 
 from __future__ import annotations
