@@ -37,9 +37,21 @@ For each scenario and each of the eight channels (cylinder x stop):
   (offline, same plant and operating point) and against the table alone
   (a second ECU, same seed, in TABLE_ONLY mode, same sequence).
 
-Usage: ``scripts/bench_control.py [--out FILE.json] [--quick] [--seed N]``.
-The JSON holds per scenario ``median_cycles_to_converge`` and
-``energy_reduction_vs_uncontrolled`` (plus the per-channel details).
+* ``mean_over_best`` per scenario, ``{"opening": x, "closing": y}``: the
+  median over the channels of the mean true energy over the scenario
+  divided by that channel's ``W_best`` (what the injector pays while the
+  controller finds and holds the optimum; 1.0 is the limit). Per channel
+  also ``w_over_best``, the energy of every cycle over ``W_best``.
+
+Usage: ``scripts/bench_control.py [--out FILE.json] [--quick] [--seed N]
+[--strategy NAME]`` (``NAME`` of ``controller.strategies.STRATEGIES``).
+The JSON holds per scenario ``median_cycles_to_converge``,
+``energy_reduction_vs_uncontrolled``, ``energy_reduction_vs_table_only``,
+``mean_over_best`` (plus the per-channel details).
+
+As a library (``scripts/bench_optimisers.py``): :func:`make_ecus`,
+:func:`references`, :func:`run_sequence` and :func:`score_all`, for any
+number of cylinders drawn from the scatter.
 """
 
 from __future__ import annotations
@@ -49,12 +61,13 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from ecu_emulator.controller.calibration import SearchSpace
+from ecu_emulator.controller.strategies import DEFAULT_STRATEGY, STRATEGIES
 from ecu_emulator.ecu import Ecu, EcuConfig, ThermalModel
 from ecu_emulator.ecu_types import ControlMode, CycleReport, OperatingPointCommand
 from ecu_emulator.plant import OperatingPoint
@@ -79,9 +92,13 @@ class Phase:
     ramp: bool = False
 
 
-def phases(quick: bool) -> list[Phase]:
-    """The scenario sequence (settling phases are not scored)."""
-    n, settle = (25, 40) if quick else (40, 60)
+def phases(quick: bool, n: int | None = None, settle: int | None = None) -> list[Phase]:
+    """The scenario sequence (settling phases are not scored). ``n``,
+    ``settle``: cycles of each scored step and of each settling phase
+    (default 40/60, 25/40 quick); the warm-up ramp keeps its 280 cycles."""
+    n_d, settle_d = (25, 40) if quick else (40, 60)
+    n = n_d if n is None else int(n)
+    settle = settle_d if settle is None else int(settle)
     warm = (20.0, 60.0, 100.0) if quick else tuple(float(t) for t in range(20, 101, 10))
     t0 = DEFAULT_OP.coil_temp_C
     return [
@@ -104,7 +121,8 @@ def phases(quick: bool) -> list[Phase]:
     ]
 
 
-def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace) -> dict[int, list[Best]]:
+def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace,
+                       cylinders: list[int] | None = None) -> dict[int, list[Best]]:
     """Per cylinder (1-based): Best at each of the phase's temperatures.
 
     The energies are expectations over the ECU's rail-pressure ripple (a
@@ -114,7 +132,7 @@ def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace) -> dict[int, 
     ripple-free minimum sits on the knife edge of a cliff that a 0.5 %
     ripple moves by about 5 us; no fixed pattern achieves it on average.)"""
     out: dict[int, list[Best]] = {}
-    for c in range(1, ecu.n_cylinders + 1):
+    for c in cylinders or range(1, ecu.n_cylinders + 1):
         refs = [best_achievable(ecu.plants[c - 1], OperatingPoint(phase.u_V, phase.p_bar, temp),
                                 ecu.drive_pattern(_no_brake()), space, ecu.config.gas_ripple_rel)
                 for temp in phase.best_temps_C]
@@ -206,6 +224,8 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                 "reduction_vs_table_only": float(np.mean(wt) / np.mean(w)),
                 "impact_velocity_m_s": v_imp, "rebound_height_m": reb,
                 "within_after_first": _stay_fraction(w, 1.1 * w_best),
+                "mean_over_best": float(np.mean(w) / np.mean(w_best)),
+                "w_over_best": [round(float(v), 4) for v in w / w_best],
             })
     firsts = [c for ch in channels for c in ch["cycles_to_converge"]]
     never = sum(1 for c in firsts if c is None)
@@ -235,6 +255,9 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                                      if ch["stop"] == stop]) /
                             np.mean([ch["w_mean"] for ch in channels if ch["stop"] == stop]))
                 for stop in STOPS},
+            "mean_over_best": {
+                stop: float(np.median([ch["mean_over_best"] for ch in channels
+                                       if ch["stop"] == stop])) for stop in STOPS},
             "n_cycles": n, "n_convergence_episodes": len(firsts),
             "cycles_to_converge_all": firsts, "max_cycles_to_converge": max(finite, default=None),
             "channels": channels}
@@ -264,7 +287,7 @@ def print_tables(results: dict) -> None:
                         f"1.1 W_best, energy x{red['opening']:.0f} (open) / x{red['closing']:.0f} "
                         f"(close) below no brake")
         for col in ("cyl", "stop", "to 1.1 W_best", "to 2 W_best", "to 90 %", "W_best", "W first",
-                    "W mean", "final/best", "x below no brake", "x below table",
+                    "W mean", "mean/best", "final/best", "x below no brake", "x below table",
                     "v_impact [m/s]", "rebound [um]"):
             t.add_column(col, justify="right")
         for ch in res["channels"]:
@@ -276,10 +299,69 @@ def print_tables(results: dict) -> None:
                     f"med {np.median([c if c is not None else 999 for c in v]):.0f} of {len(v)}")
             t.add_row(str(ch["cylinder"]), ch["stop"], fmt(cyc), fmt(ch["cycles_to_2_best"]),
                       fmt(cs), f"{ch['w_best']:.1e}", f"{ch['w_first']:.1e}",
-                      f"{ch['w_mean']:.1e}", f"{ch['final_over_best']:.1f}",
+                      f"{ch['w_mean']:.1e}", f"{ch['mean_over_best']:.1f}",
+                      f"{ch['final_over_best']:.1f}",
                       f"{ch['reduction_vs_no_brake']:.0f}", f"{ch['reduction_vs_table_only']:.1f}",
                       f"{ch['impact_velocity_m_s']:.3f}", f"{ch['rebound_height_m'] * 1e6:.1f}")
         con.print(t)
+
+
+def make_ecus(seed: int, strategy: str = DEFAULT_STRATEGY, n_cylinders: int = 4
+              ) -> tuple[Ecu, Ecu]:
+    """The closed-loop ECU (``strategy``) and its TABLE_ONLY twin, same seed
+    (same plants drawn from the scatter, same noise), ``n_cylinders``
+    injectors fired in order 1..n."""
+    order = (1, 3, 4, 2) if n_cylinders == 4 else tuple(range(1, n_cylinders + 1))
+    cfg = EcuConfig(thermal=ThermalModel(mode="ramp", ramp_K_per_s=8.0),
+                    n_cylinders=n_cylinders, firing_order=order)
+    ecu = Ecu(cfg, seed=seed, strategy=strategy)
+    table_ecu = Ecu(replace(cfg, mode=ControlMode.TABLE_ONLY), seed=seed)
+    return ecu, table_ecu
+
+
+def ref_key(ecu: Ecu, cylinder: int, phase: Phase, space: SearchSpace) -> str:
+    """Cache key of one cylinder's references in one phase: its plant, the
+    ripple, the search space and the phase's operating points (not the seed
+    or the number of cylinders: the same injector has the same optimum)."""
+    return json.dumps([repr(ecu.plants[cylinder - 1]), ecu.config.gas_ripple_rel, repr(space),
+                       phase.u_V, phase.p_bar, list(phase.best_temps_C)])
+
+
+def references(ecu: Ecu, seq: list[Phase], space: SearchSpace | None = None,
+               cache: Path | None = None) -> dict[str, dict[int, list[Best]]]:
+    """Offline references of every counted phase (see :func:`offline_references`).
+
+    ``cache``: a JSON file of references per injector and phase
+    (:func:`ref_key`); those found there are not searched again (the dense
+    searches are expensive and do not depend on the strategy), new ones are
+    added."""
+    space = space or SearchSpace()
+    store: dict = {}
+    if cache is not None and cache.is_file():
+        try:
+            store = json.loads(cache.read_text())
+        except (OSError, ValueError):
+            store = {}
+    out = {}
+    for ph in seq:
+        if not ph.counted:
+            continue
+        keys = {c: ref_key(ecu, c, ph, space) for c in range(1, ecu.n_cylinders + 1)}
+        missing = [c for c, k in keys.items() if k not in store]
+        if missing:
+            found = offline_references(ecu, ph, space, missing)
+            store.update({keys[c]: [vars(b) for b in refs] for c, refs in found.items()})
+            if cache is not None:   # after every phase: an interrupted run keeps its searches
+                cache.write_text(json.dumps(store))
+        out[ph.name] = {c: [Best(**b) for b in store[k]] for c, k in keys.items()}
+    return out
+
+
+def score_all(seq: list[Phase], recs: dict[str, Record], trecs: dict[str, Record],
+              refs: dict[str, dict[int, list[Best]]]) -> dict[str, dict]:
+    """:func:`score` of every counted phase, by name."""
+    return {ph.name: score(ph, recs[ph.name], trecs[ph.name], refs[ph.name])
+            for ph in seq if ph.counted}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -287,27 +369,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     ap.add_argument("--quick", action="store_true", help="shorter phases, 3 warm-up references")
     ap.add_argument("--seed", type=int, default=0, help="ECU seed (scatter and noise)")
+    ap.add_argument("--strategy", choices=sorted(STRATEGIES), default=DEFAULT_STRATEGY,
+                    help="search strategy of the optimisers (default %(default)s)")
+    ap.add_argument("--refs-cache", type=Path, default=None, metavar="FILE.json",
+                    help="reuse / store the offline references here (they do not depend "
+                         "on the strategy)")
     ns = ap.parse_args(argv)
     if ns.out is not None and not ns.out.parent.is_dir():
         print(f"bench_control: cannot write {ns.out}: no directory {ns.out.parent}", file=sys.stderr)
         return 2
     t_start = time.perf_counter()
     seq = phases(ns.quick)
-    cfg = EcuConfig(thermal=ThermalModel(mode="ramp", ramp_K_per_s=8.0))
-    ecu = Ecu(cfg, seed=ns.seed)
-    table_ecu = Ecu(EcuConfig(thermal=cfg.thermal, mode=ControlMode.TABLE_ONLY), seed=ns.seed)
-    space = SearchSpace()
+    ecu, table_ecu = make_ecus(ns.seed, ns.strategy)
     print("offline references (dense search per cylinder) ...", flush=True)
-    refs = {ph.name: offline_references(ecu, ph, space) for ph in seq if ph.counted}
+    refs = references(ecu, seq, cache=ns.refs_cache)
     print(f"  done in {time.perf_counter() - t_start:.0f} s", flush=True)
-    print("closed loop (CLOSED_LOOP_2D) ...", flush=True)
+    print(f"closed loop (CLOSED_LOOP_2D, strategy {ns.strategy}) ...", flush=True)
     recs = run_sequence(ecu, seq)
     print("table only (TABLE_ONLY, same seed) ...", flush=True)
     trecs = run_sequence(table_ecu, seq)
-    results = {"seed": ns.seed, "quick": ns.quick, "scenarios": {}}
-    for ph in seq:
-        if ph.counted:
-            results["scenarios"][ph.name] = score(ph, recs[ph.name], trecs[ph.name], refs[ph.name])
+    results = {"seed": ns.seed, "quick": ns.quick, "strategy": ns.strategy,
+               "scenarios": score_all(seq, recs, trecs, refs)}
     results["n_learned"] = {c.cylinder: c.n_learned for c in ecu.controllers}
     results["runtime_s"] = time.perf_counter() - t_start
     print_tables(results)
@@ -316,6 +398,7 @@ def main(argv: list[str] | None = None) -> int:
                    "median_cycles_to_90pct_reduction": v["median_cycles_to_90pct_reduction"],
                    "energy_reduction_vs_uncontrolled": v["energy_reduction_vs_uncontrolled"],
                    "energy_reduction_vs_table_only": v["energy_reduction_vs_table_only"],
+                   "mean_over_best": v["mean_over_best"],
                    "w_first_over_no_brake": v["w_first_over_no_brake"]}
                for k, v in results["scenarios"].items()}
     print(json.dumps(summary, indent=1))

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ecu_emulator.controller.channel import (BaseTable, CylinderController, SafeLimits,
-                                             default_table_path)
+from ecu_emulator.controller.channel import (BaseTable, ChannelConfig, CylinderController,
+                                             SafeLimits, default_table_path)
 from ecu_emulator.controller.lookup_table import LookupTable, LUTGrid
 from ecu_emulator.ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReason,
                                     UnsafePatternError)
@@ -31,7 +31,13 @@ def small_table() -> BaseTable:
 
 
 def controller(mode=ControlMode.CLOSED_LOOP_2D) -> CylinderController:
-    c = CylinderController(1, small_table(), LIMITS, OP, mode=mode)
+    return controller_with(mode=mode)
+
+
+def controller_with(mode=ControlMode.CLOSED_LOOP_2D, strategy: str = "dfp") -> CylinderController:
+    """A controller past its first (no-brake) event, with ``strategy``."""
+    c = CylinderController(1, small_table(), LIMITS, OP, mode=mode,
+                           config=ChannelConfig(strategy=strategy))
     c.next_pattern()
     c.tell_energies(5e-3, 1e-2)        # the first (no-brake) event
     return c
@@ -96,7 +102,12 @@ def test_shipped_table_loads_and_is_finite():
 
 # ------------------------------------------------------------ controller logic
 
-def test_first_event_fires_no_brake_then_the_table():
+def test_first_event_fires_no_brake_or_the_table_then_the_table():
+    braked = CylinderController(1, small_table(), LIMITS, OP,
+                                config=ChannelConfig(first_event_brake=True))
+    p0 = braked.next_pattern()
+    assert (p0.t_p_o_us, p0.t_b_o_us) == pytest.approx((1450.0, 300.0))
+    assert (p0.t_p_c_us, p0.t_b_c_us) == pytest.approx((980.0, 550.0))
     c = CylinderController(1, small_table(), LIMITS, OP)
     p0 = c.next_pattern()
     assert p0.t_b_o_us == 0.0 and p0.t_b_c_us == 0.0

@@ -55,6 +55,7 @@ All state lives in the objects; nothing is module-level mutable.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -68,11 +69,14 @@ from ..ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReas
 from ..plant.energy import EnergyWindow
 from ..plant.parameters import InjectorParameters, default_injector
 from .acquisition import SampledEvent
-from .dfp import DFPConfig, DFPOptimiser, PatternBounds, SearchMode
+from .dfp import DFPConfig, PatternBounds, SearchMode
 from .dfp import OptimiserState as DFPState
+from .strategies import STRATEGIES, Strategy, make_strategy
 from .lookup_table import LookupTable, Stop
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
                        TemperatureObserver, TemperatureObserverConfig, motion_onset)
+
+log = logging.getLogger(__name__)
 
 __all__ = ["BaseTable", "ChannelConfig", "ChannelMeasurement", "CylinderController",
            "SafeLimits", "STOPS", "default_table_path"]
@@ -268,6 +272,11 @@ class ChannelConfig:
     """Tuning of one cylinder's controller (sources in each field's comment).
 
     - ``dfp_open``/``dfp_close``: the two optimisers (see dfp.DFPConfig).
+    - ``strategy``: the search strategy of both optimisers, by name
+      (:data:`~ecu_emulator.controller.strategies.STRATEGIES`); a peer of
+      the DFP takes its defaults with the DFP tuning's ``scale_s``,
+      ``initial_step`` and ``max_step`` (the same units and step limits
+      on the same landscape).
     - ``observer``/``temperature``: the observers' tuning.
     - ``window``: the Eq. 15/16 energy window (the plant's default, so both
       energies use the same window).
@@ -305,10 +314,22 @@ class ChannelConfig:
       corrected: the brake it places keeps every later onset unclean
       (found at 10 V with a hot coil: the closing brake re-caught the
       needle for 150 cycles, W at the no-brake level).
+    - ``first_event_brake``: the very first event fires the table's brakes
+      at the nominal onsets (True) instead of no brake (False, the
+      default). Measured (scripts/bench_control.py --quick, seed 0): with
+      the brakes, the opening's first event costs 5e3-3e4x W_best, 5-60x
+      the energy of no brake at all (the coil-resistance scatter moves the
+      lift-off by up to +-70 us, which puts the table's brake where it
+      stops the needle short of the pole), and the closing's is better on
+      two cylinders, worse on one; the start's mean_over_best rose from
+      21 to 650 (opening). So the first event stays a measurement of the
+      onsets; each later stop fired without a brake to see its onset is
+      logged with the reason.
     """
 
     dfp_open: DFPConfig = field(default_factory=_dfp_tuned)
     dfp_close: DFPConfig = field(default_factory=_dfp_tuned)
+    strategy: str = "dfp"
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     temperature: TemperatureObserverConfig = field(default_factory=TemperatureObserverConfig)
     window: EnergyWindow = field(default_factory=EnergyWindow)
@@ -321,10 +342,14 @@ class ChannelConfig:
     onset_clearance_s: float = 20e-6
     onset_probe_after: int = 3
     onset_learning: float = 0.2
+    first_event_brake: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.learn_fraction <= 1.0:
             raise ValueError("learn_fraction must be in [0, 1]")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {self.strategy!r}; choose one of "
+                             f"{', '.join(sorted(STRATEGIES))}")
 
 
 @dataclass(frozen=True)
@@ -344,7 +369,7 @@ class _StopState:
     """Book-keeping of one stop's optimiser (mutable, private)."""
 
     name: str
-    opt: DFPOptimiser
+    opt: Strategy
     reason: ReinitReason = ReinitReason.STARTUP
     n_converged_seen: int = 0
     n_reinit_seen: int = 0
@@ -411,8 +436,10 @@ class CylinderController:
         for name, _, _ in STOPS:
             r = np.asarray(self.config.trust_radius_s, float)
             st = _StopState(name, None, box_lo=-r, box_hi=r)        # type: ignore[arg-type]
-            st.opt = DFPOptimiser(np.zeros(2), self._box(name, st), cfgs[name],
-                                  self._search_mode())
+            dfp = cfgs[name]
+            st.opt = make_strategy(self.config.strategy, np.zeros(2), self._box(name, st),
+                                   mode=self._search_mode(), config=dfp, scale_s=dfp.scale_s,
+                                   initial_step=dfp.initial_step, max_step=dfp.max_step)
             self._stops[name] = st
         self.n_learned = 0
 
@@ -438,8 +465,8 @@ class CylinderController:
         """Last measured operating point (U [V], p [bar], T-estimate [deg C])."""
         return self._op
 
-    def optimiser(self, stop: str) -> DFPOptimiser:
-        """The DFP optimiser of ``stop`` ("opening"/"closing"); it works on
+    def optimiser(self, stop: str) -> Strategy:
+        """The optimiser (search strategy) of ``stop`` ("opening"/"closing"); it works on
         the offsets ``[dt_p, dt_b]`` [s] from the table's base values."""
         return self._stops[stop].opt
 
@@ -474,13 +501,19 @@ class CylinderController:
         self._asked = False
         if self._manual is not None and not self._frozen:
             pat = self._manual
-        elif self._n_events == 0 or self._mode is ControlMode.OFF:
-            # No brake pulse before the first event: the table positions the
-            # brake after the motion onset, which is not observed yet, and a
-            # cylinder's coil-resistance scatter moves the onset by +-70 us,
-            # enough to put a brake where it stops the needle short of the
-            # pole (worse than bouncing). The first event is a measurement.
+        elif self._mode is ControlMode.OFF or (self._n_events == 0 and
+                                                 not self.config.first_event_brake):
+            # No brake pulse (OFF, or a first event kept as a pure onset
+            # measurement, see ChannelConfig.first_event_brake).
+            if self._n_events == 0 and self._mode is not ControlMode.OFF:
+                log.info("cyl%d: first event fired without brakes to observe the motion "
+                         "onsets (no onset seen yet; a brake from the nominal onset can stop "
+                         "the needle short of the pole)", self.cylinder)
             pat = PulsePatternUs(self.limits.t_p_o[0] / US, 0.0, self.limits.t_p_c[0] / US, 0.0)
+        elif self._n_events == 0:
+            # The table's brakes at the nominal onsets: the onsets are seen
+            # behind them (see ChannelConfig.first_event_brake).
+            pat = _pattern_us(self._table_start("opening"), self._table_start("closing"))
         elif self._frozen or self._mode is ControlMode.TABLE_ONLY:
             yo, yc = self._table_start("opening"), self._table_start("closing")
             pat = self._onset_probes(_pattern_us(yo, yc))
@@ -511,6 +544,9 @@ class CylinderController:
             st.probing = n > 0 and st.n_unclean >= n
             if st.probing:
                 st.n_probes += 1
+                log.info("cyl%d %s: fired without a brake to observe the motion onset "
+                         "(%d events in a row without a clean onset behind the brake)",
+                         self.cylinder, name, st.n_unclean)
                 if name == "opening":
                     pat = PulsePatternUs(self.limits.t_p_o[0] / US, 0.0, pat.t_p_c_us, pat.t_b_c_us)
                 else:
