@@ -84,7 +84,7 @@ def _seq(*actions: Action) -> Action:
 SCENARIOS: tuple[Scenario, ...] = (
     Scenario("default_seed0", 0, 80),
     Scenario("default_seed3", 3, 60),
-    Scenario("supply_step", 5, 90, actions={30: _op(u_supply_V=11.0)}),
+    Scenario("supply_step", 5, 90, actions={30: _op(u_supply_V=10.0)}),
     Scenario("operating_points", 1, 110, actions={
         25: _op(coil_temp_C=70.0), 50: _op(p_gas_bar=9.0, u_supply_V=13.0),
         75: _op(engine_speed_rpm=5000.0, t_inj_us=3500.0), 95: _op(u_supply_V=15.5)}),
