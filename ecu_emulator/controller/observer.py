@@ -55,16 +55,17 @@ the same function and window as Eq. 15 uses for the true lift.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..plant._numpy_exact import np_mean
 from ..plant.energy import EnergyWindow, bouncing_energy
 from ..plant.materials import MU_0
 from ..plant.parameters import CoilParameters, InjectorParameters, default_injector
 from ..plant.temperature import coil_temperature_C
+from . import _observer_kernel as _k
 from .acquisition import SampledEvent
 
 __all__ = ["MagneticModel", "ObserverConfig", "PositionObserver", "Reconstruction",
@@ -113,16 +114,18 @@ class MagneticModel:
         """Air gap [m] at lift [m] (DESIGN.md: g = g_residual + stroke - x)."""
         return self.g_residual_m + self.stroke_m - np.asarray(lift_m, float)
 
+    def _kernel_args(self) -> tuple:
+        """The model as the kernels take it (after ``n_turns``)."""
+        return (self._phi_grid, self._theta_grid, self._phi_max, self._slope_end,
+                self._r_gap_per_m, self.g_residual_m, self.stroke_m)
+
     def iron_mmf_A(self, phi_Wb: np.ndarray | float) -> np.ndarray:
-        """MMF [A] across core, casing and plunger at flux ``phi`` (Eqs. 1, 3-5); odd."""
+        """MMF [A] across core, casing and plunger at flux ``phi`` (Eqs. 1, 3-5); odd.
+        Linear interpolation in the table, linear beyond it (saturated)."""
         phi = np.asarray(phi_Wb, float)
-        mag = np.abs(phi)
-        theta = np.interp(mag, self._phi_grid, self._theta_grid)
-        over = mag > self._phi_max
-        if np.any(over):
-            theta = np.where(over, self._theta_grid[-1] + (mag - self._phi_max) * self._slope_end,
-                             theta)
-        return np.sign(phi) * theta
+        out = _k.iron_mmf_array(np.ascontiguousarray(phi).ravel(), self._phi_grid,
+                                self._theta_grid, self._phi_max, self._slope_end)
+        return out.reshape(phi.shape)
 
     def current_A(self, phi_Wb: np.ndarray | float, lift_m: np.ndarray | float) -> np.ndarray:
         """Coil current [A] at flux [Wb] and lift [m] (Eq. 7)."""
@@ -141,15 +144,9 @@ class MagneticModel:
         """
         i = np.asarray(i_A, float)
         if np.ndim(lift_m) == 0:
-            theta = self._phi_grid * (float(self.gap_m(lift_m)) * self._r_gap_per_m) \
-                + self._theta_grid
-            mmf = self.n_turns * np.abs(i)
-            phi = np.interp(mmf, theta, self._phi_grid)
-            over = mmf > theta[-1]
-            if np.any(over):
-                slope = float(self.gap_m(lift_m)) * self._r_gap_per_m + self._slope_end
-                phi = np.where(over, self._phi_max + (mmf - theta[-1]) / slope, phi)
-            return np.sign(i) * phi
+            out = _k.flux_array_at_lift(np.ascontiguousarray(i).ravel(), float(lift_m),
+                                        self.n_turns, *self._kernel_args())
+            return out.reshape(i.shape)
         x = np.broadcast_to(np.asarray(lift_m, float), i.shape)
         sign = np.sign(i)
         mag = np.abs(i)
@@ -167,11 +164,10 @@ class MagneticModel:
 
         Not clipped and undefined where ``phi`` is 0 (callers mask those).
         """
-        phi = np.asarray(phi_Wb, float)
-        i = np.asarray(i_A, float)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            gap = (self.n_turns * i - self.iron_mmf_A(phi)) / (phi * self._r_gap_per_m)
-        return self.g_residual_m + self.stroke_m - gap
+        phi, i = np.broadcast_arrays(np.asarray(phi_Wb, float), np.asarray(i_A, float))
+        out = _k.lift_array(np.ascontiguousarray(phi).ravel(), np.ascontiguousarray(i).ravel(),
+                            self.n_turns, *self._kernel_args())
+        return out.reshape(phi.shape)
 
 
 # --------------------------------------------------------------------------
@@ -191,6 +187,10 @@ class SteadyState:
     u_supply_V: float
     u_coil_V: float
     di_A: float
+
+
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
 
 
 class AutoZero:
@@ -218,14 +218,14 @@ class AutoZero:
         if event.i_coil_zero_A.size:
             self.n = min(self.n + 1, self.n_max)
             w = 1.0 / self.n
-            self.offset_u_V += w * (float(np.mean(event.u_coil_zero_V)) - self.offset_u_V)
-            self.offset_i_A += w * (float(np.mean(event.i_coil_zero_A)) - self.offset_i_A)
+            u0, i0 = event.u_coil_zero_V, event.i_coil_zero_A
+            self.offset_u_V += w * (float(np_mean(u0, 0, u0.size)) - self.offset_u_V)
+            self.offset_i_A += w * (float(np_mean(i0, 0, i0.size)) - self.offset_i_A)
         if self.n == 0:
             return event
-        return dataclasses.replace(
-            event, u_coil_V=event.u_coil_V - self.offset_u_V,
-            i_coil_A=event.i_coil_A - self.offset_i_A,
-            u_coil_zero_V=np.zeros(0), i_coil_zero_A=np.zeros(0))
+        return SampledEvent(event.t_s, event.u_coil_V - self.offset_u_V,
+                            event.i_coil_A - self.offset_i_A, event.u_supply_V, event.t_inj_s,
+                            event.edges_s, _EMPTY, _EMPTY)
 
 
 def find_steady_state(event: SampledEvent, t_window_s: float, t_guard_s: float,
@@ -234,24 +234,14 @@ def find_steady_state(event: SampledEvent, t_window_s: float, t_guard_s: float,
     current is settled there: no commanded edge inside, and the change of the
     current across the window (difference of the means of its two halves,
     which averages the noise) below ``max_rel_change`` of its mean."""
-    t1 = event.t_inj_s - t_guard_s
-    t0 = t1 - t_window_s
-    if t0 <= 0.0:
-        return None
-    if any(t0 - t_guard_s < e < t1 + t_guard_s for e in event.edges_s[1:]
-           if abs(e - event.t_inj_s) > 1e-12):
-        return None
-    sel = (event.t_s >= t0) & (event.t_s <= t1)
-    if np.count_nonzero(sel) < 8:
-        return None
-    i = event.i_coil_A[sel]
-    half = i.size // 2
-    di = float(np.mean(i[half:]) - np.mean(i[:half]))
-    i_mean = float(np.mean(i))
-    if not i_mean > 0 or abs(di) > max_rel_change * i_mean:
-        return None
-    return SteadyState(t0, t1, i_mean, float(np.mean(event.u_supply_V[sel])),
-                       float(np.mean(event.u_coil_V[sel])), di)
+    found, t0, t1, i_mean, u_s, u_c, di = _k.steady_state_kernel(
+        event.t_s, event.i_coil_A, event.u_supply_V, event.u_coil_V, _edge_array(event),
+        event.t_inj_s, t_window_s, t_guard_s, max_rel_change)
+    return SteadyState(t0, t1, i_mean, u_s, u_c, di) if found else None
+
+
+def _edge_array(event: SampledEvent) -> np.ndarray:
+    return np.array(event.edges_s, dtype=float)
 
 
 # --------------------------------------------------------------------------
@@ -421,213 +411,64 @@ class Reconstruction:
                                window or EnergyWindow())
 
 
-def _increments(t: np.ndarray, y: np.ndarray, edges: tuple[float, ...]) -> np.ndarray:
-    """Integral of sampled y over each sample interval [t_k, t_k+1].
-
-    ``y`` is smooth between the commanded edges and jumps at them (the
-    sample at an edge time already shows the state after the edge). Inside
-    a piece between edges: the 4-point rule ``dt/24 (-y0 + 13 y1 + 13 y2 -
-    y3)`` (exact for cubics), 3-point rules at the ends of a piece. An
-    interval that contains an edge is split there and each side integrated
-    with its own piece's samples, extrapolated linearly to the edge time.
-    """
-    n = t.size
-    dt = np.diff(t)
-    inc = 0.5 * (y[:-1] + y[1:]) * dt
-    cuts = _edge_intervals(t, edges)
-    starts = [0] + [j + 1 for j, _ in cuts] + [n]
-    for a, b in zip(starts[:-1], starts[1:]):
-        # Piece: samples a .. b-1, intervals a .. b-2.
-        m = b - a
-        if m >= 4:
-            k = np.arange(a + 1, b - 2)
-            inc[k] = dt[k] / 24.0 * (-y[k - 1] + 13 * y[k] + 13 * y[k + 1] - y[k + 2])
-        if m >= 3:
-            inc[a] = dt[a] / 12.0 * (5 * y[a] + 8 * y[a + 1] - y[a + 2])
-            k = b - 2
-            inc[k] = dt[k] / 12.0 * (-y[k - 1] + 8 * y[k] + 5 * y[k + 1])
-    for j, e_idx in cuts:
-        te = edges[e_idx]
-        left, right = te - t[j], t[j + 1] - te
-        y_l = y[j] + (y[j] - y[j - 1]) * left / dt[j - 1] if j >= 1 else y[j]
-        y_r = (y[j + 1] + (y[j + 1] - y[j + 2]) * right / dt[j + 1]) if j + 2 < n else y[j + 1]
-        inc[j] = 0.5 * (y[j] + y_l) * left + 0.5 * (y_r + y[j + 1]) * right
-    return inc
-
-
-def _edge_intervals(t: np.ndarray, edges: tuple[float, ...]) -> list[tuple[int, int]]:
-    """(sample interval j with t[j] < edge <= t[j+1], edge index) for each edge in the record."""
-    out = []
-    for n, e in enumerate(edges):
-        if e <= t[0] or e > t[-1]:
-            continue
-        j = int(np.searchsorted(t, e, side="left")) - 1
-        if 0 <= j < t.size - 1:
-            out.append((j, n))
-    return out
-
-
-def _cumulative(inc: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(inc)])
-
-
-def _smooth(y: np.ndarray, breaks: list[int]) -> np.ndarray:
-    """Zero-phase 5-tap binomial filter [1 4 6 4 1]/16 (noise x 0.52, -3 dB at
-    ~19 kHz at 100 kHz sampling: the bounces, > 0.1 ms, pass), applied
-    separately on each piece between commanded edges (a sample index in
-    ``breaks`` starts a new piece). The two samples at each end of a piece
-    stay raw: right after an edge the current can halve within a sample
-    period, and a filter there would mix states that Eq. 7 must not mix."""
-    out = np.array(y, float)
-    bounds = [0] + sorted(b for b in set(breaks) if 0 < b < y.size) + [y.size]
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        if b - a > 4:
-            seg = y[a:b]
-            out[a + 2:b - 2] = (seg[:-4] + 4 * seg[1:-3] + 6 * seg[2:-2] + 4 * seg[3:-1]
-                                + seg[4:]) / 16.0
-    return out
+_DRIFT_CODES = {"charge": _k.DRIFT_CHARGE, "time": _k.DRIFT_TIME, "two-term": _k.DRIFT_TWO_TERM}
 
 
 class PositionObserver:
-    """Needle position from coil voltage and current (see the module docstring)."""
+    """Needle position from coil voltage and current (see the module docstring).
+
+    The numerical steps (quadrature with the edges, drift anchors,
+    Eq. 7 per sample, filling the unobservable samples) are compiled in
+    ``_observer_kernel.reconstruct_kernel``; this class holds the model and
+    the configuration and types the result.
+    """
 
     def __init__(self, params: InjectorParameters | None = None,
                  config: ObserverConfig | None = None) -> None:
         self.params = params or default_injector()
         self.config = config or ObserverConfig()
         self.model = MagneticModel(self.params)
+        self._drift_code = _DRIFT_CODES[self.config.drift_model]
 
-    def reconstruct(self, event: SampledEvent, r_coil_ohm: float) -> Reconstruction:
-        """Reconstruct flux and lift of one event with coil resistance ``r_coil_ohm`` [ohm]."""
+    def reconstruct(self, event: SampledEvent, r_coil_ohm: float,
+                    steady: SteadyState | None | object = ...) -> Reconstruction:
+        """Reconstruct flux and lift of one event with coil resistance ``r_coil_ohm`` [ohm].
+
+        ``steady``: the event's open steady state if the caller already has
+        it for this observer's window (:func:`find_steady_state` with
+        ``t_window_s``, ``t_guard_s``, ``max_rel_change``); by default it is
+        found here. Raises ``numpy.linalg.LinAlgError`` when the two-term
+        drift system is singular."""
         c = self.config
         model = self.model
-        stroke = model.stroke_m
-        t, u, i = event.t_s, event.u_coil_V, event.i_coil_A
-        n = model.n_turns
-        edges = tuple(e for e in event.edges_s if e > 0.0)
-        inc = _increments(t, u - r_coil_ohm * i, edges) / n                  # Eq. 2
-        q = _cumulative(_increments(t, i, edges))                            # charge [A s]
-        breaks = [j + 1 for j, _ in _edge_intervals(t, edges)]
-        i_f = _smooth(i, breaks) if c.smoothing else i
-
-        # End state: on the seat, flux = model flux at x = 0 for the measured current.
-        end = t >= t[-1] - c.t_end_avg_s
-        i_end = float(np.mean(i[end]))
-        phi_end_model = float(model.flux_Wb(i_end, 0.0))
-        t_end = float(np.mean(t[end]))
-        q_end = float(np.mean(q[end]))
-
-        # A preliminary estimate, corrected for a resistance error only (the
-        # dominant drift: Eq. 14's temperature drives R), tells where the
-        # needle rests at the pole. Across a commanded edge there, the
-        # integrand jumps and, with the iron saturated (small incremental
-        # inductance), the current falls by half within microseconds, which
-        # no 10 us quadrature follows; with the needle at rest the flux is a
-        # function of the current alone, so the flux change across the edge
-        # comes from the model instead. (On the seat the iron is not
-        # saturated, the transient is slow and the quadrature is better than
-        # a model that assumes rest.)
-        phi_raw = _cumulative(inc)
-        e_end = float(np.mean(phi_raw[end])) - phi_end_model
-        q_scale = q / q_end if q_end > 0 else t / t_end
-        x_pre = np.clip(model.lift_m(phi_raw - e_end * q_scale, i_f), 0.0, stroke)
-        tol = c.rest_tolerance * stroke
-        changed = False
-        for j, _ in _edge_intervals(t, edges):
-            # Samples <= j precede the edge; the fast part of the transient
-            # lies in the interval that starts at the edge, so the model
-            # bridges two intervals, from sample j to sample j + 2. Raw
-            # currents: a filter would smear the fast fall.
-            if j < 3 or j + 2 >= t.size:
-                continue
-            if np.all(stroke - x_pre[j - 3:j + 1] <= tol) and abs(i[j]) >= c.i_min_A:
-                inc[j:j + 2] = np.diff(model.flux_Wb(i[j:j + 3], stroke))
-                changed = True
-        if changed:
-            phi_raw = _cumulative(inc)
-            e_end = float(np.mean(phi_raw[end])) - phi_end_model
-            x_pre = np.clip(model.lift_m(phi_raw - e_end * q_scale, i_f), 0.0, stroke)
-
-        # Anchors: known flux errors at known times (0 at switch-on, the
-        # open steady state if any, the end state), and between them the
-        # correction follows the drift basis.
-        anchors_t = [0.0]
-        anchors_w = [0.0]
-        anchors_e = [0.0]
-        basis = t if c.drift_model == "time" else q
-        steady = find_steady_state(event, c.t_window_s, c.t_guard_s, c.max_rel_change)
-        if steady is not None and c.use_open_state:
-            ss = (t >= steady.t_start_s) & (t <= steady.t_end_s)
-            # Open (not stuck on the seat, e.g. at too low a supply)? The
-            # preliminary estimate tells.
-            if float(np.median(x_pre[ss])) > c.open_fraction * stroke:
-                phi_open = float(model.flux_Wb(steady.i_A, stroke))
-                anchors_t.append(float(np.mean(t[ss])))
-                anchors_w.append(float(np.mean(basis[ss])))
-                anchors_e.append(float(np.mean(phi_raw[ss])) - phi_open)
-        anchors_t.append(t_end)
-        anchors_w.append(float(np.mean(basis[end])))
-        anchors_e.append(e_end)
-        if c.drift_model == "two-term" and len(anchors_t) == 3:
+        if steady is ...:
+            steady = find_steady_state(event, c.t_window_s, c.t_guard_s, c.max_rel_change)
+        edges = np.array([e for e in event.edges_s if e > 0.0], dtype=float)
+        has_ss = steady is not None
+        args = (model.n_turns, *model._kernel_args())
+        phi_raw, q, i_f, cuts, n_a, anchors_t, anchors_w, anchors_e, two_term, system = \
+            _k.reconstruct_anchors(
+                event.t_s, event.u_coil_V, event.i_coil_A, edges, float(r_coil_ohm), *args,
+                c.i_min_A, c.t_end_avg_s, self._drift_code, c.use_open_state, c.smoothing,
+                c.rest_tolerance, c.open_fraction, has_ss, steady.t_start_s if has_ss else 0.0,
+                steady.t_end_s if has_ss else 0.0, steady.i_A if has_ss else 0.0)
+        c0 = c1 = 0.0
+        if two_term:
             # Two error terms through the two anchors: a scale error of the
             # flux (gain of the voltage channel) and a charge-proportional
             # one (resistance error). Offsets are gone with the auto-zero.
-            ss = (t >= steady.t_start_s) & (t <= steady.t_end_s)
-            m = np.array([[float(np.mean(phi_raw[ss])), float(np.mean(q[ss]))],
-                          [float(np.mean(phi_raw[end])), float(np.mean(q[end]))]])
-            coef = np.linalg.solve(m, np.array(anchors_e[1:]))
-            corr = coef[0] * phi_raw + coef[1] * q
-            mode = "two-term"
-        else:
-            corr = _piecewise_correction(basis, t, anchors_t, anchors_w, anchors_e)
-            mode = f"{c.drift_model}-{len(anchors_t) - 1}"
-        phi = phi_raw - corr
-
-        x = model.lift_m(_smooth(phi, breaks) if c.smoothing else phi, i_f)
-        observable = (np.abs(i_f) >= c.i_min_A) & (phi > 0.0) & np.isfinite(x)
-        x = _fill_unobservable(t, x, observable)
-        x = np.clip(x, 0.0, stroke)
-        return Reconstruction(t_s=t, flux_Wb=phi, lift_m=x, observable=observable,
-                              stroke_m=stroke, t_off_s=event.t_off_s,
-                              r_used_ohm=float(r_coil_ohm), anchors_s=tuple(anchors_t[1:]),
-                              anchor_errors_Wb=tuple(anchors_e[1:]), drift_model=mode,
-                              steady=steady)
-
-
-def _piecewise_correction(basis: np.ndarray, t: np.ndarray, anchors_t: list[float],
-                          anchors_w: list[float], anchors_e: list[float]) -> np.ndarray:
-    """Flux correction [Wb] through the anchor errors, interpolated between
-    anchors along ``basis`` (charge or time, increasing), extrapolated with
-    the last piece's slope beyond the last anchor."""
-    corr = np.zeros_like(t)
-    for k in range(1, len(anchors_t)):
-        t0, t1 = anchors_t[k - 1], anchors_t[k]
-        w0, w1 = anchors_w[k - 1], anchors_w[k]
-        e0, e1 = anchors_e[k - 1], anchors_e[k]
-        sel = (t > t0) & (t <= t1) if k < len(anchors_t) - 1 else t > t0
-        if w1 - w0 > 0:
-            corr[sel] = e0 + (e1 - e0) * (basis[sel] - w0) / (w1 - w0)
-        else:
-            corr[sel] = e1
-    return corr
-
-
-def _fill_unobservable(t: np.ndarray, x: np.ndarray, ok: np.ndarray) -> np.ndarray:
-    """Fill masked samples: 0 (on the seat) before the first observable one,
-    linear between observable neighbours, last value held at the end."""
-    if ok.all():
-        return x
-    out = np.array(x, float)
-    idx = np.nonzero(ok)[0]
-    if idx.size == 0:
-        return np.zeros_like(out)
-    first = idx[0]
-    out[:first] = 0.0
-    bad = ~ok
-    bad[:first] = False
-    if bad.any():
-        out[bad] = np.interp(t[bad], t[idx], x[idx])
-    return out
+            c0, c1 = np.linalg.solve(system.reshape(2, 2), anchors_e[1:3])
+        phi, x, observable = _k.reconstruct_lift(
+            event.t_s, phi_raw, q, i_f, cuts, *args, c.i_min_A, self._drift_code, c.smoothing,
+            n_a, anchors_t, anchors_w, anchors_e, two_term, float(c0), float(c1))
+        n_a -= 1
+        mode = "two-term" if two_term else f"{c.drift_model}-{n_a}"
+        return Reconstruction(t_s=event.t_s, flux_Wb=phi, lift_m=x, observable=observable,
+                              stroke_m=model.stroke_m, t_off_s=event.t_off_s,
+                              r_used_ohm=float(r_coil_ohm),
+                              anchors_s=tuple(float(v) for v in anchors_t[1:n_a + 1]),
+                              anchor_errors_Wb=tuple(float(v) for v in anchors_e[1:n_a + 1]),
+                              drift_model=mode, steady=steady)
 
 
 @dataclass(frozen=True)
@@ -659,36 +500,11 @@ def motion_onset(t_s: np.ndarray, lift_m: np.ndarray, stroke_m: float,
     the crossing time is linear between samples. None when the needle never
     gets there. The base-value table stores brake positions after these
     onsets (scripts/calibrate_lut.py)."""
-    t = np.asarray(t_s, float)
-    x = np.asarray(lift_m, float)
-    level = ONSET_THRESHOLD * stroke_m
-    half = 0.5 * stroke_m
-    k_off = int(np.searchsorted(t, t_off_s))
-
-    def crossing(j0: int, j1: int, y: np.ndarray) -> float | None:
-        """Last crossing of y from <= 0 to > 0 at or before j1 (after j0)."""
-        below = np.nonzero(y[j0:j1 + 1] <= 0.0)[0]
-        if below.size == 0:
-            return None
-        j = j0 + int(below[-1])
-        if j + 1 > j1:
-            return None
-        y0, y1 = y[j], y[j + 1]
-        frac = -y0 / (y1 - y0) if y1 != y0 else 0.0
-        return float(t[j] + frac * (t[j + 1] - t[j]))
-
-    lift_off = None
-    up = np.nonzero(x[:k_off] > half)[0]
-    if up.size:
-        lift_off = crossing(0, int(up[0]), x - level)
-    release = None
-    was_open = 0 < k_off < x.size and x[k_off - 1] > stroke_m - level
-    if was_open:
-        down = np.nonzero(x[k_off:] < half)[0]
-        if down.size:
-            r = crossing(k_off - 1, k_off + int(down[0]), (stroke_m - level) - x)
-            release = None if r is None else r - t_off_s
-    return MotionOnset(lift_off, release)
+    has_lo, lift_off, has_rel, release = _k.motion_onset_kernel(
+        np.ascontiguousarray(t_s, dtype=float), np.ascontiguousarray(lift_m, dtype=float),
+        float(stroke_m), float(t_off_s), ONSET_THRESHOLD)
+    return MotionOnset(float(lift_off) if has_lo else None,
+                       float(release) if has_rel else None)
 
 
 def lift_error_stats(true_t_s: np.ndarray, true_lift_m: np.ndarray, rec: Reconstruction,

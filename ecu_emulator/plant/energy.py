@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _energy_kernel as _k
+
 
 @dataclass(frozen=True)
 class EnergyWindow:
@@ -46,56 +48,57 @@ class EnergyWindow:
             raise ValueError("EnergyWindow.arrival_tolerance must be in (0, 0.5)")
 
 
-def _first_crossing(t: np.ndarray, d: np.ndarray, level: float) -> float | None:
-    """First time [s] the sampled distance d falls to ``level`` (linear between samples)."""
-    below = np.nonzero(d <= level)[0]
-    if below.size == 0:
-        return None
-    j = below[0]
-    if j == 0:
-        return float(t[0])
-    d0, d1 = d[j - 1], d[j]
-    return float(t[j - 1] + (t[j] - t[j - 1]) * (d0 - level) / (d0 - d1))
+def _as_float_array(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=float)
+
+
+def _check_record(t: np.ndarray, y: np.ndarray) -> None:
+    if t.ndim != 1 or t.shape != y.shape or t.size == 0:
+        raise ValueError(f"need two non-empty 1-D arrays of one length (got {t.shape}, {y.shape})")
 
 
 def window_integral(t: np.ndarray, y: np.ndarray, a: float, b: float) -> float:
-    """Trapezoidal integral of sampled y over [a, b], interpolating at the ends."""
-    if b <= a:
-        return 0.0
-    inner = (t > a) & (t < b)
-    tt = np.concatenate([[a], t[inner], [b]])
-    yy = np.concatenate([[np.interp(a, t, y)], y[inner], [np.interp(b, t, y)]])
-    return float(np.trapezoid(yy, tt))
+    """Trapezoidal integral of sampled y over [a, b] (``t`` increasing),
+    interpolating at the ends."""
+    t, y = _as_float_array(t), _as_float_array(y)
+    _check_record(t, y)
+    return float(_k.window_integral_kernel(t, y, float(a), float(b)))
+
+
+def _to_pole(stop: str) -> bool:
+    if stop == "pole":
+        return True
+    if stop == "seat":
+        return False
+    raise ValueError(f"stop must be 'pole' or 'seat' (got {stop!r})")
 
 
 def window_start(t_s: np.ndarray, lift_m: np.ndarray, stroke_m: float, t_off_s: float,
                  stop: str, window: EnergyWindow) -> float:
     """Start [s] of the energy window: first arrival or deadline, whichever is first."""
-    if stop == "pole":
-        t0, deadline, d = 0.0, window.t_deadline_open_s, stroke_m - lift_m
-    elif stop == "seat":
-        t0, deadline, d = t_off_s, t_off_s + window.t_deadline_close_s, lift_m
-    else:
-        raise ValueError(f"stop must be 'pole' or 'seat' (got {stop!r})")
-    sel = t_s >= t0
-    t_arr = _first_crossing(t_s[sel], d[sel], window.arrival_tolerance * stroke_m)
-    return deadline if t_arr is None else min(t_arr, deadline)
+    t_s, lift_m = _as_float_array(t_s), _as_float_array(lift_m)
+    _check_record(t_s, lift_m)
+    return float(_k.window_start_kernel(
+        t_s, lift_m, float(stroke_m), float(t_off_s),
+        _to_pole(stop), window.t_deadline_open_s, window.t_deadline_close_s,
+        window.arrival_tolerance))
 
 
 def bouncing_energy(t_s: np.ndarray, lift_m: np.ndarray, stroke_m: float, t_off_s: float,
                     stop: str, window: EnergyWindow = EnergyWindow()) -> float:
     """Bouncing energy W at ``stop`` ("pole" = opening, "seat" = closing), dimensionless.
 
-    ``t_s`` [s] and ``lift_m`` [m] are the sampled (true or reconstructed)
-    lift; ``t_off_s`` is the switch-off edge. The opening window is cut at the
-    switch-off edge, where the closing begins.
+    ``t_s`` [s, increasing] and ``lift_m`` [m] are the sampled (true or
+    reconstructed) lift, clipped to [0, stroke] here; ``t_off_s`` is the
+    switch-off edge. The window is :func:`window_start` plus
+    ``t_window_s``; the opening window is cut at the switch-off edge, where
+    the closing begins, and both at the end of the record; W is the
+    :func:`window_integral` of ``(d / stroke)^2`` over it, divided by
+    ``t_window_s``. Compiled (``_energy_kernel.py``).
     """
-    t_s = np.asarray(t_s, dtype=float)
-    lift_m = np.clip(np.asarray(lift_m, dtype=float), 0.0, stroke_m)
-    start = window_start(t_s, lift_m, stroke_m, t_off_s, stop, window)
-    end = start + window.t_window_s
-    d = (stroke_m - lift_m) if stop == "pole" else lift_m
-    if stop == "pole":
-        end = min(end, t_off_s)
-    end = min(end, float(t_s[-1]))
-    return window_integral(t_s, (d / stroke_m) ** 2, start, end) / window.t_window_s
+    t_s, lift_m = _as_float_array(t_s), _as_float_array(lift_m)
+    _check_record(t_s, lift_m)
+    return float(_k.bouncing_energy_kernel(
+        t_s, lift_m, float(stroke_m), float(t_off_s),
+        _to_pole(stop), window.t_window_s, window.t_deadline_open_s, window.t_deadline_close_s,
+        window.arrival_tolerance))
