@@ -17,8 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..plant._numpy_exact import (first_above, first_at_or_above, interp, interp_at,
-                                  median, np_mean)
+from ..plant._numpy_exact import first_above, first_at_or_above, interp, median, np_mean
 
 #: Drift models (ObserverConfig.drift_model) as kernel codes.
 DRIFT_CHARGE, DRIFT_TIME, DRIFT_TWO_TERM = 0, 1, 2
@@ -29,39 +28,48 @@ DRIFT_CHARGE, DRIFT_TIME, DRIFT_TWO_TERM = 0, 1, 2
 # --------------------------------------------------------------------------
 
 @njit(cache=True, error_model="numpy")
-def iron_mmf(phi, phi_grid, theta_grid, phi_max, slope_end):
-    """MagneticModel.iron_mmf_A for one flux [Wb]."""
+def iron_mmf(phi, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end):
+    """MagneticModel.iron_mmf_A for one flux [Wb]: np.interp in the uniform
+    table (``theta_slopes`` its interval slopes, as np.interp computes them;
+    ``grid_inv`` = points per Wb for the first guess of the interval), linear
+    beyond it; odd."""
     mag = abs(phi)
-    if mag != mag:
-        return mag
     n = phi_grid.size
     if mag > phi_max:
         theta = theta_grid[n - 1] + (mag - phi_max) * slope_end
+    elif mag != mag:
+        return mag
     else:
-        # Uniform grid: start from the arithmetic guess, then the exact
-        # bracketing interval as np.interp's bisection finds it.
-        j = int(mag * ((n - 1) / phi_max))
+        # The arithmetic guess, then the exact interval np.interp's search finds.
+        j = int(mag * grid_inv)
         if j > n - 1:
             j = n - 1
         while j > 0 and phi_grid[j] > mag:
             j -= 1
         while j < n - 1 and phi_grid[j + 1] <= mag:
             j += 1
-        theta = interp_at(mag, j, phi_grid, theta_grid)
-    return np.sign(phi) * theta
+        if j == n - 1 or phi_grid[j] == mag:
+            theta = theta_grid[j]
+        else:
+            theta = theta_slopes[j] * (mag - phi_grid[j]) + theta_grid[j]
+    if phi > 0.0:
+        return theta
+    if phi < 0.0:
+        return -theta
+    return 0.0 * theta                # np.sign(0) * theta
 
 
 @njit(cache=True, error_model="numpy")
-def lift_from_flux(phi, i, n_turns, phi_grid, theta_grid, phi_max, slope_end, r_gap_per_m,
+def lift_from_flux(phi, i, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m,
                    g_residual, stroke):
     """MagneticModel.lift_m for one sample (unclipped; inf/NaN where phi = 0)."""
-    gap = (n_turns * i - iron_mmf(phi, phi_grid, theta_grid, phi_max, slope_end)) / \
+    gap = (n_turns * i - iron_mmf(phi, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end)) / \
         (phi * r_gap_per_m)
     return (g_residual + stroke) - gap
 
 
 @njit(cache=True, error_model="numpy")
-def flux_at_lift(i, lift, n_turns, phi_grid, theta_grid, phi_max, slope_end, r_gap_per_m,
+def flux_at_lift(i, lift, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m,
                  g_residual, stroke):
     """MagneticModel.flux_Wb for one current [A] at one (scalar) lift [m]:
     the MMF table at that gap, ``phi_grid * gap * R' + theta_grid``,
@@ -278,7 +286,7 @@ def _clip(v, hi):
 
 
 @njit(cache=True, error_model="numpy")
-def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, phi_max,
+def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                         slope_end, r_gap_per_m, g_residual, stroke, i_min, t_end_avg,
                         drift_model, use_open_state, smoothing, rest_tolerance, open_fraction,
                         has_steady, ss_t0, ss_t1, ss_i):
@@ -305,7 +313,7 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, p
     # End state: on the seat, flux = model flux at x = 0 for the measured current.
     k_end = first_at_or_above(t, t[n - 1] - t_end_avg)
     i_end = np_mean(i, k_end, n)
-    phi_end_model = flux_at_lift(i_end, 0.0, n_turns, phi_grid, theta_grid, phi_max, slope_end,
+    phi_end_model = flux_at_lift(i_end, 0.0, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end,
                                  r_gap_per_m, g_residual, stroke)
     t_end = np_mean(t, k_end, n)
     q_end = np_mean(q, k_end, n)
@@ -313,15 +321,12 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, p
     # Preliminary estimate (resistance error only), see observer.py.
     phi_raw = cumulative(inc)
     e_end = np_mean(phi_raw, k_end, n) - phi_end_model
+    bridged = np.zeros(cuts.shape[0], dtype=np.bool_)
     q_scale = np.empty(n)
     by_charge = q_end > 0
     for k in range(n):
         q_scale[k] = q[k] / q_end if by_charge else t[k] / t_end
-    x_pre = np.empty(n)
-    for k in range(n):
-        x_pre[k] = _clip(lift_from_flux(phi_raw[k] - e_end * q_scale[k], i_f[k], n_turns,
-                                        phi_grid, theta_grid, phi_max, slope_end, r_gap_per_m,
-                                        g_residual, stroke), stroke)
+    # x_pre is needed only before the edges and in the steady window: computed there.
     tol = rest_tolerance * stroke
     changed = False
     for p in range(cuts.shape[0]):
@@ -330,25 +335,29 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, p
             continue
         at_rest = True
         for k in range(j - 3, j + 1):
-            if not stroke - x_pre[k] <= tol:
+            x_pre = _clip(lift_from_flux(phi_raw[k] - e_end * q_scale[k], i_f[k], n_turns,
+                                         phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m,
+                                         g_residual, stroke), stroke)
+            if not stroke - x_pre <= tol:
                 at_rest = False
         if at_rest and abs(i[j]) >= i_min:
-            f0 = flux_at_lift(i[j], stroke, n_turns, phi_grid, theta_grid, phi_max, slope_end,
+            bridged[p] = True
+            changed = True
+    for p in range(cuts.shape[0]):
+        if bridged[p]:
+            # Raw currents: a filter would smear the fast fall.
+            j = cuts[p, 0]
+            f0 = flux_at_lift(i[j], stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end,
                               r_gap_per_m, g_residual, stroke)
-            f1 = flux_at_lift(i[j + 1], stroke, n_turns, phi_grid, theta_grid, phi_max,
+            f1 = flux_at_lift(i[j + 1], stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                               slope_end, r_gap_per_m, g_residual, stroke)
-            f2 = flux_at_lift(i[j + 2], stroke, n_turns, phi_grid, theta_grid, phi_max,
+            f2 = flux_at_lift(i[j + 2], stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                               slope_end, r_gap_per_m, g_residual, stroke)
             inc[j] = f1 - f0
             inc[j + 1] = f2 - f1
-            changed = True
     if changed:
         phi_raw = cumulative(inc)
         e_end = np_mean(phi_raw, k_end, n) - phi_end_model
-        for k in range(n):
-            x_pre[k] = _clip(lift_from_flux(phi_raw[k] - e_end * q_scale[k], i_f[k], n_turns,
-                                            phi_grid, theta_grid, phi_max, slope_end,
-                                            r_gap_per_m, g_residual, stroke), stroke)
 
     # Anchors: 0 at switch-on, the open steady state if any, the end state.
     basis = t if drift_model == DRIFT_TIME else q
@@ -361,8 +370,14 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, p
         a_ss = first_at_or_above(t, ss_t0)
         b_ss = first_above(t, ss_t1)
     if has_steady and use_open_state:
-        if median(x_pre, a_ss, b_ss) > open_fraction * stroke:
-            phi_open = flux_at_lift(ss_i, stroke, n_turns, phi_grid, theta_grid, phi_max,
+        x_ss = np.empty(max(b_ss - a_ss, 0))
+        for k in range(a_ss, b_ss):
+            x_ss[k - a_ss] = _clip(lift_from_flux(phi_raw[k] - e_end * q_scale[k], i_f[k],
+                                                  n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
+                                                  slope_end, r_gap_per_m, g_residual, stroke),
+                                   stroke)
+        if median(x_ss, 0, x_ss.size) > open_fraction * stroke:
+            phi_open = flux_at_lift(ss_i, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                                     slope_end, r_gap_per_m, g_residual, stroke)
             anchors_t[n_a] = np_mean(t, a_ss, b_ss)
             anchors_w[n_a] = np_mean(basis, a_ss, b_ss)
@@ -383,7 +398,7 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, p
 
 
 @njit(cache=True, error_model="numpy")
-def reconstruct_lift(t, phi_raw, q, i_f, cuts, n_turns, phi_grid, theta_grid, phi_max,
+def reconstruct_lift(t, phi_raw, q, i_f, cuts, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                      slope_end, r_gap_per_m, g_residual, stroke, i_min, drift_model, smoothing,
                      n_a, anchors_t, anchors_w, anchors_e, two_term, c0, c1):
     """Second half of PositionObserver.reconstruct: the drift correction
@@ -405,7 +420,7 @@ def reconstruct_lift(t, phi_raw, q, i_f, cuts, n_turns, phi_grid, theta_grid, ph
     x = np.empty(n)
     observable = np.empty(n, dtype=np.bool_)
     for k in range(n):
-        x[k] = lift_from_flux(phi_f[k], i_f[k], n_turns, phi_grid, theta_grid, phi_max,
+        x[k] = lift_from_flux(phi_f[k], i_f[k], n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                               slope_end, r_gap_per_m, g_residual, stroke)
         observable[k] = abs(i_f[k]) >= i_min and phi[k] > 0.0 and np.isfinite(x[k])
     fill_unobservable(t, x, observable)
@@ -485,31 +500,31 @@ def motion_onset_kernel(t, x, stroke, t_off, threshold):
 # --------------------------------------------------------------------------
 
 @njit(cache=True, error_model="numpy")
-def iron_mmf_array(phi, phi_grid, theta_grid, phi_max, slope_end):
+def iron_mmf_array(phi, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end):
     """:func:`iron_mmf` per element of a flat array."""
     out = np.empty(phi.size)
     for k in range(phi.size):
-        out[k] = iron_mmf(phi[k], phi_grid, theta_grid, phi_max, slope_end)
+        out[k] = iron_mmf(phi[k], phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end)
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def lift_array(phi, i, n_turns, phi_grid, theta_grid, phi_max, slope_end, r_gap_per_m,
+def lift_array(phi, i, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m,
                g_residual, stroke):
     """:func:`lift_from_flux` per element of two flat arrays of one size."""
     out = np.empty(phi.size)
     for k in range(phi.size):
-        out[k] = lift_from_flux(phi[k], i[k], n_turns, phi_grid, theta_grid, phi_max,
+        out[k] = lift_from_flux(phi[k], i[k], n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                                 slope_end, r_gap_per_m, g_residual, stroke)
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def flux_array_at_lift(i, lift, n_turns, phi_grid, theta_grid, phi_max, slope_end,
+def flux_array_at_lift(i, lift, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end,
                        r_gap_per_m, g_residual, stroke):
     """:func:`flux_at_lift` per element of a flat array of currents, one lift."""
     out = np.empty(i.size)
     for k in range(i.size):
-        out[k] = flux_at_lift(i[k], lift, n_turns, phi_grid, theta_grid, phi_max, slope_end,
+        out[k] = flux_at_lift(i[k], lift, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end,
                               r_gap_per_m, g_residual, stroke)
     return out

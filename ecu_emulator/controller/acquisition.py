@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..plant.simulate import SAMPLE_RATE_HZ, Trace
+from . import _acquisition_kernel as _k
 
 __all__ = ["AcquisitionConfig", "AdcChannel", "AdcChannelSpec", "Acquisition",
            "SampledEvent"]
@@ -141,6 +142,10 @@ class AcquisitionConfig:
             raise ValueError("n_pretrigger must be >= 0")
 
 
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
+
+
 class AdcChannel:
     """One converter with its own generator and fixed calibration residuals."""
 
@@ -153,21 +158,52 @@ class AdcChannel:
         self.gain = float(1.0 + rng.normal(0.0, spec.gain_error_rms)) if noisy else 1.0
         self.n_clipped = 0
 
+    def _noise(self, n: int) -> np.ndarray:
+        """The next ``n`` noise samples of this channel (empty when ideal)."""
+        if self._noisy and self.spec.noise_rms > 0:
+            return self._rng.normal(0.0, self.spec.noise_rms, size=n)
+        return _EMPTY
+
+    def _quantise(self, x: np.ndarray, noise: np.ndarray, noise_at: int) -> np.ndarray:
+        s = self.spec
+        out = np.empty(x.size)
+        self.n_clipped += _k.quantise(x, self.gain, self.offset, noise, noise_at, s.lo, s.lsb,
+                                      s.hi - s.lsb, out)
+        return out
+
     def convert(self, x: np.ndarray | float) -> np.ndarray:
         """ADC readings (channel unit) of the true values ``x`` (same shape)."""
-        s = self.spec
         x = np.asarray(x, dtype=float)
-        y = self.gain * x + self.offset
-        if self._noisy and s.noise_rms > 0:
-            y = y + self._rng.normal(0.0, s.noise_rms, size=x.shape)
-        q = s.lsb
-        y = s.lo + np.round((y - s.lo) / q) * q
-        top = s.hi - q                       # the largest code
-        over = (y < s.lo) | (y > top)
-        if np.any(over):
-            self.n_clipped += int(np.count_nonzero(over))
-            y = np.clip(y, s.lo, top)
-        return y
+        flat = np.ascontiguousarray(x).ravel()
+        return self._quantise(flat, self._noise(flat.size), 0).reshape(x.shape)
+
+    def convert_record(self, x: np.ndarray, n_zero: int) -> tuple[np.ndarray, np.ndarray]:
+        """Readings of the record ``x`` (1-D) and then of ``n_zero`` samples
+        of 0 (the idle coil after it): the same readings, noise included, as
+        ``convert(x)`` followed by ``convert(np.zeros(n_zero))``."""
+        x = np.ascontiguousarray(x, dtype=float)
+        noise = self._noise(x.size + n_zero)
+        s = self.spec
+        zero = np.empty(n_zero)
+        self.n_clipped += _k.quantise_constant(0.0, n_zero, self.gain, self.offset, noise,
+                                               x.size, s.lo, s.lsb, s.hi - s.lsb, zero)
+        return self._quantise(x, noise, 0), zero
+
+    def convert_constant(self, value: float, n: int) -> np.ndarray:
+        """``convert(np.full(n, value))``."""
+        s = self.spec
+        out = np.empty(n)
+        self.n_clipped += _k.quantise_constant(float(value), n, self.gain, self.offset,
+                                               self._noise(n), 0, s.lo, s.lsb, s.hi - s.lsb, out)
+        return out
+
+    def mean_reading(self, value: float, n: int) -> float:
+        """``float(np.mean(convert(np.full(n, value))))``."""
+        s = self.spec
+        mean, n_over = _k.mean_reading(float(value), n, self.gain, self.offset, self._noise(n),
+                                       s.lo, s.lsb, s.hi - s.lsb)
+        self.n_clipped += n_over
+        return float(mean)
 
 
 @dataclass(frozen=True)
@@ -238,13 +274,13 @@ class Acquisition:
         if abs(dt * self.config.sample_rate_hz - 1.0) > 1e-6:
             raise ValueError(f"trace sampled at {1 / dt:.0f} Hz, the ADC runs at "
                              f"{self.config.sample_rate_hz:.0f} Hz")
-        i = self.coil_current[cylinder_index].convert(trace.i_coil_A)
-        u = self.coil_voltage[cylinder_index].convert(trace.u_coil_V)
-        us = self.supply_voltage.convert(np.full(trace.t_s.shape,
-                                                 trace.operating_point.u_supply_V))
+        # Per channel the record's samples and then the idle coil's: the
+        # order in which each channel's generator draws its noise.
         n0 = self.config.n_pretrigger
-        i0 = self.coil_current[cylinder_index].convert(np.zeros(n0))
-        u0 = self.coil_voltage[cylinder_index].convert(np.zeros(n0))
+        i, i0 = self.coil_current[cylinder_index].convert_record(trace.i_coil_A, n0)
+        u, u0 = self.coil_voltage[cylinder_index].convert_record(trace.u_coil_V, n0)
+        us = self.supply_voltage.convert_constant(trace.operating_point.u_supply_V,
+                                                  trace.t_s.size)
         edges, _ = trace.pattern.edges()
         return SampledEvent(t_s=trace.t_s.copy(), u_coil_V=u, i_coil_A=i, u_supply_V=us,
                             t_inj_s=trace.pattern.t_inj_s, edges_s=tuple(float(e) for e in edges),
@@ -252,11 +288,11 @@ class Acquisition:
 
     def read_gas_pressure_bar(self, p_true_bar: float, n_avg: int = 16) -> float:
         """Gas pressure [bar] averaged over ``n_avg`` samples (one reading per cycle)."""
-        return float(np.mean(self.gas_pressure.convert(np.full(n_avg, p_true_bar))))
+        return self.gas_pressure.mean_reading(p_true_bar, n_avg)
 
     def read_supply_V(self, u_true_V: float, n_avg: int = 16) -> float:
         """Supply voltage [V] averaged over ``n_avg`` samples."""
-        return float(np.mean(self.supply_voltage.convert(np.full(n_avg, u_true_V))))
+        return self.supply_voltage.mean_reading(u_true_V, n_avg)
 
     def read_coil_temperature_C(self, cylinder_index: int, t_true_C: float) -> float:
         """Coil temperature sensor [deg C] of one cylinder (informational)."""

@@ -230,8 +230,7 @@ class BaseTable:
         on = self.nominal_onset_s(op, stop) if onset_s is None else onset_s
         rel = np.array([max(float(y_s[0]) - on, 0.0), float(y_s[1])])
         t = self.relative
-        orig = LookupTable(t.grid, t.original_values, learning_rate=1.0,
-                           max_deviation_s=None).lookup(*op, _table_stop(stop))
+        orig = t.lookup_original(*op, _table_stop(stop))
         target = np.maximum(orig + float(fraction) * (rel - orig), 0.0)
         # weight 1 / rate: the table at op moves all the way to the target.
         return t.learn(op, _table_stop(stop), target, 1.0 / t.learning_rate)

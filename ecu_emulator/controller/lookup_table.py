@@ -23,7 +23,6 @@ Everything lives in the object; no module-level mutable state.
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import datetime as _dt
 import hashlib
@@ -37,6 +36,8 @@ from types import MappingProxyType
 from typing import Any, Callable, Sequence
 
 import numpy as np
+
+from . import _table_kernel as _k
 
 __all__ = ("LUTGrid", "LookupTable", "Stop", "parameter_hash", "FORMAT_NAME", "FORMAT_VERSION")
 
@@ -121,6 +122,25 @@ def parameter_hash(obj: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+#: Stop or its value string -> index in the value array (a dict look-up
+#: instead of the slower ``Stop(stop).index``).
+_STOP_INDEX = {Stop.OPENING: 0, Stop.CLOSING: 1, "opening": 0, "closing": 1}
+
+
+def _stop_index(stop: Stop | str) -> int:
+    try:
+        return _STOP_INDEX[stop]
+    except (KeyError, TypeError):
+        raise ValueError(f"{stop!r} is not a valid Stop") from None
+
+
+def _finite_point(u: float, p: float, T: float) -> tuple[float, float, float]:
+    u, p, T = float(u), float(p), float(T)
+    if not (math.isfinite(u) and math.isfinite(p) and math.isfinite(T)):
+        raise ValueError("points must be finite (N, 3): u_supply_V, p_gas_bar, coil_temp_C")
+    return u, p, T
+
+
 def _op_values(op: Any) -> tuple[float, float, float]:
     """(u [V], p [bar], T [deg C]) from an object with u_supply_V, p_gas_bar
     and coil_temp_C or coil_temp_K."""
@@ -168,6 +188,7 @@ class LookupTable:
         if max_deviation_s is not None and not max_deviation_s > 0:
             raise ValueError("max_deviation_s must be > 0 or None")
         self._values = v
+        self._axes = grid.axes          # contiguous float arrays for the kernels
         if original_values is None:
             self._original = v.copy()
         else:
@@ -257,31 +278,13 @@ class LookupTable:
                     weights.append(w)
         return corners, np.stack(weights, axis=1)
 
-    def _point_weights(self, u: float, p: float, T: float) -> list[tuple[tuple[int, int, int], float]]:
-        """The 8 (node index, trilinear weight) pairs of one point, clamped to the grid.
-
-        Plain floats: the controller looks up single points every cycle, where
-        numpy's per-call overhead on tiny arrays would cost more than the sums.
-        """
-        per_axis = []
-        for x, ax in zip((u, p, T), self._grid.axes):
-            n = ax.size
-            if n == 1:
-                per_axis.append(((0, 1.0),))
-                continue
-            x = min(max(x, float(ax[0])), float(ax[-1]))
-            i = min(max(bisect.bisect_right(ax.tolist(), x) - 1, 0), n - 2)
-            f = (x - float(ax[i])) / (float(ax[i + 1]) - float(ax[i]))
-            per_axis.append(((i, 1.0 - f), (i + 1, f)))
-        return [((iu, ip, it), wu * wp * wt) for iu, wu in per_axis[0] for ip, wp in per_axis[1]
-                for it, wt in per_axis[2]]
-
-    def _lookup_point(self, u: float, p: float, T: float, stop_index: int) -> np.ndarray:
-        out = np.zeros(2)
-        for node, w in self._point_weights(u, p, T):
-            if w:
-                out += w * self._values[node + (stop_index,)]
-        return out
+    def _lookup_point(self, u: float, p: float, T: float, stop_index: int,
+                      values: np.ndarray | None = None) -> np.ndarray:
+        """One point of ``values`` (default: the current ones), compiled:
+        the controller looks up single points every cycle, where numpy's
+        per-call overhead on tiny arrays would cost more than the sums."""
+        return _k.lookup_point(self._values if values is None else values, *self._axes,
+                               u, p, T, stop_index)
 
     def lookup_many(self, points: np.ndarray) -> np.ndarray:
         """Vectorised interpolation: points (N, 3) of (U [V], p [bar],
@@ -299,11 +302,14 @@ class LookupTable:
                stop: Stop | str) -> np.ndarray:
         """Base pattern ``[t_p, t_b]`` [s] (Eqs. 17-18) of one stop at an
         operating point; clamped to the grid outside it."""
-        s = Stop(stop)
-        u, p, T = float(u_supply_V), float(p_gas_bar), float(coil_temp_C)
-        if not (math.isfinite(u) and math.isfinite(p) and math.isfinite(T)):
-            raise ValueError("points must be finite (N, 3): u_supply_V, p_gas_bar, coil_temp_C")
-        return self._lookup_point(u, p, T, s.index)
+        return self._lookup_point(*_finite_point(u_supply_V, p_gas_bar, coil_temp_C),
+                                  _stop_index(stop))
+
+    def lookup_original(self, u_supply_V: float, p_gas_bar: float, coil_temp_C: float,
+                        stop: Stop | str) -> np.ndarray:
+        """:meth:`lookup` in the original (calibrated) values, before any learning."""
+        return self._lookup_point(*_finite_point(u_supply_V, p_gas_bar, coil_temp_C),
+                                  _stop_index(stop), self._original)
 
     def base_values(self, op: Any, stop: Stop | str) -> np.ndarray:
         """:meth:`lookup` for an operating-point object (``u_supply_V``,
@@ -326,7 +332,7 @@ class LookupTable:
         ``max_deviation_s`` of the original table and >= 0. Returns the new
         table value at ``op``.
         """
-        s = Stop(stop)
+        stop_index = _stop_index(stop)
         y = np.asarray(y_converged, float).reshape(2)
         if not np.all(np.isfinite(y)):
             raise ValueError(f"converged pattern {tuple(y)} is not finite")
@@ -334,23 +340,13 @@ class LookupTable:
             raise ValueError("weight must be a finite number >= 0")
         u, p, T = (tuple(float(v) for v in op) if isinstance(op, (tuple, list, np.ndarray))
                    else _op_values(op))
-        pairs = self._point_weights(u, p, T)
         eta = min(max(self.learning_rate * weight, 0.0), 1.0)
-        e = y - self._lookup_point(u, p, T, s.index)
-        norm = sum(w * w for _, w in pairs)
-        if eta == 0.0 or norm == 0.0:
-            return self._lookup_point(u, p, T, s.index)
-        for node3, w in pairs:
-            if w == 0.0:
-                continue
-            node = node3 + (s.index,)
-            new = self._values[node] + eta * w * e / norm
-            if self.max_deviation_s is not None:
-                o = self._original[node]
-                new = np.clip(new, o - self.max_deviation_s, o + self.max_deviation_s)
-            self._values[node] = np.maximum(new, 0.0)
-        self.n_learned += 1
-        return self._lookup_point(u, p, T, s.index)
+        learnt, value = _k.learn_point(
+            self._values, self._original, *self._axes, u, p, T, stop_index, float(y[0]),
+            float(y[1]), eta, -1.0 if self.max_deviation_s is None else self.max_deviation_s)
+        if learnt:
+            self.n_learned += 1
+        return value
 
     def reset(self) -> None:
         """Forget all learning: back to the original (calibrated) table."""

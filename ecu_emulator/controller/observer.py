@@ -107,6 +107,10 @@ class MagneticModel:
         self._phi_grid = np.linspace(0.0, self._phi_max, self.TABLE_POINTS)
         self._theta_grid = sum(length * curve.h_of_b(self._phi_grid / area)
                                for curve, length, area in iron)
+        # np.interp's interval slopes (the same quotients it computes) and
+        # the points per Wb, for the kernels' look-up.
+        self._theta_slopes = np.append(np.diff(self._theta_grid) / np.diff(self._phi_grid), 0.0)
+        self._grid_inv = (self.TABLE_POINTS - 1) / self._phi_max
         # Beyond the table every material is saturated: dB/dH = mu_0.
         self._slope_end = sum(length / (MU_0 * area) for _, length, area in iron)
 
@@ -116,15 +120,15 @@ class MagneticModel:
 
     def _kernel_args(self) -> tuple:
         """The model as the kernels take it (after ``n_turns``)."""
-        return (self._phi_grid, self._theta_grid, self._phi_max, self._slope_end,
-                self._r_gap_per_m, self.g_residual_m, self.stroke_m)
+        return (self._phi_grid, self._theta_grid, self._theta_slopes, self._grid_inv,
+                self._phi_max, self._slope_end, self._r_gap_per_m, self.g_residual_m,
+                self.stroke_m)
 
     def iron_mmf_A(self, phi_Wb: np.ndarray | float) -> np.ndarray:
         """MMF [A] across core, casing and plunger at flux ``phi`` (Eqs. 1, 3-5); odd.
         Linear interpolation in the table, linear beyond it (saturated)."""
         phi = np.asarray(phi_Wb, float)
-        out = _k.iron_mmf_array(np.ascontiguousarray(phi).ravel(), self._phi_grid,
-                                self._theta_grid, self._phi_max, self._slope_end)
+        out = _k.iron_mmf_array(np.ascontiguousarray(phi).ravel(), *self._kernel_args()[:6])
         return out.reshape(phi.shape)
 
     def current_A(self, phi_Wb: np.ndarray | float, lift_m: np.ndarray | float) -> np.ndarray:
