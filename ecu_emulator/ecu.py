@@ -395,8 +395,9 @@ class Ecu:
         self._pending.clear()
         ops, p_true, p_meas = [], [], []
         for i in order:
-            eps = float(np.clip(self._rng_ripple.normal(0.0, self.config.gas_ripple_rel),
-                                -0.02, 0.02))
+            # clipped to +-2 % (as np.clip, without its per-call cost on a scalar)
+            eps = min(max(float(self._rng_ripple.normal(0.0, self.config.gas_ripple_rel)),
+                          -0.02), 0.02)
             p = self._p_set * (1.0 + eps)
             p_true.append(p)
             ops.append(OperatingPoint(self._u_set, p, self._coil_temp[i]))
@@ -525,8 +526,10 @@ def _rebound(tr: Trace, stop: str) -> float:
     im = tr.first_impact(stop)
     if im is None:
         return 0.0
+    # The samples after the impact (and before switch-off) as an index range:
+    # the time axis increases.
+    a = int(np.searchsorted(tr.t_s, im.t_s, side="right"))
     if stop == "pole":
-        sel = (tr.t_s > im.t_s) & (tr.t_s < tr.t_off_s)
-        return float(np.max(tr.stroke_m - tr.lift_m[sel])) if np.any(sel) else 0.0
-    sel = tr.t_s > im.t_s
-    return float(np.max(tr.lift_m[sel])) if np.any(sel) else 0.0
+        b = int(np.searchsorted(tr.t_s, tr.t_off_s, side="left"))
+        return float(np.max(tr.stroke_m - tr.lift_m[a:b])) if b > a else 0.0
+    return float(np.max(tr.lift_m[a:])) if a < tr.t_s.size else 0.0

@@ -56,6 +56,7 @@ All state lives in the objects; nothing is module-level mutable.
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -130,16 +131,26 @@ class SafeLimits:
                              f"record of {t_record_after_off_s * 1e6:.0f} us after switch-off")
         return cls((edge_margin_s, hi_po), (0.0, tb_o), (edge_margin_s, hi_pc), (0.0, tb_c))
 
+    def __post_init__(self) -> None:
+        # The boxes are asked for several times per cycle: built once (the
+        # limits are frozen). Not fields: equality stays the four ranges'.
+        boxes = {"opening": PatternBounds((self.t_p_o[0], self.t_b_o[0]),
+                                          (self.t_p_o[1], self.t_b_o[1])),
+                 "closing": PatternBounds((self.t_p_c[0], self.t_b_c[0]),
+                                          (self.t_p_c[1], self.t_b_c[1]))}
+        object.__setattr__(self, "_boxes", boxes)
+        object.__setattr__(self, "_box_arrays", {k: (np.asarray(b.lo, float),
+                                                     np.asarray(b.hi, float))
+                                                 for k, b in boxes.items()})
+
     def bounds(self, stop: str) -> PatternBounds:
         """The optimiser's box [t_p, t_b] [s] of one stop ("opening"/"closing")."""
-        if stop == "opening":
-            return PatternBounds((self.t_p_o[0], self.t_b_o[0]), (self.t_p_o[1], self.t_b_o[1]))
-        return PatternBounds((self.t_p_c[0], self.t_b_c[0]), (self.t_p_c[1], self.t_b_c[1]))
+        return self._boxes["opening" if stop == "opening" else "closing"]
 
     def clip(self, stop: str, y: Sequence[float]) -> np.ndarray:
         """``y = [t_p, t_b]`` [s] clipped into the box of ``stop``."""
-        b = self.bounds(stop)
-        return np.minimum(np.maximum(np.asarray(y, float), b.lo), b.hi)
+        lo, hi = self._box_arrays["opening" if stop == "opening" else "closing"]
+        return np.minimum(np.maximum(np.asarray(y, float), lo), hi)
 
     def as_us_dict(self) -> dict:
         """``{"t_p_o_us": (lo, hi), ...}`` in microseconds (CAN node, bench)."""
@@ -616,7 +627,7 @@ class CylinderController:
             hist.clear()
             hist.extend(shifted)
         hist.append(value - self.table.nominal_onset_s(self._op, stop))
-        self._onset_offset[stop] = float(np.median(hist))
+        self._onset_offset[stop] = float(statistics.median(hist))   # = np.median, cheaper
 
     def _after_tell(self, st: _StopState, w: float) -> None:
         """Cliff fence, learning on each new convergence; the DFP's own

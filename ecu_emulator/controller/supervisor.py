@@ -61,6 +61,17 @@ class Variable(str, Enum):
     ENGINE_SPEED = "engine_speed"
 
 
+#: The configuration's term set and the input's field of each variable
+#: (attribute names: a dict built per call cost more than the inference).
+_TERM_FIELD = {Variable.SUPPLY_VOLTAGE: "supply_voltage_V",
+               Variable.GAS_PRESSURE: "gas_pressure_bar",
+               Variable.COIL_TEMPERATURE: "coil_temperature_K",
+               Variable.ENGINE_SPEED: "engine_speed_rpm"}
+_INPUT_FIELD = {Variable.SUPPLY_VOLTAGE: "u_supply_V", Variable.GAS_PRESSURE: "p_gas_bar",
+                Variable.COIL_TEMPERATURE: "coil_temp_K",
+                Variable.ENGINE_SPEED: "engine_speed_rpm"}
+
+
 def trapezoid(x: float, a: float, b: float, c: float, d: float) -> float:
     """Trapezoidal membership: 0 below a, rising to 1 at b, 1 up to c,
     falling to 0 at d. ``a == b`` or ``c == d`` give vertical edges,
@@ -151,10 +162,7 @@ class SupervisorConfig:
 
     def terms(self, v: Variable) -> Ruspini3:
         """Term set of one variable."""
-        return {Variable.SUPPLY_VOLTAGE: self.supply_voltage_V,
-                Variable.GAS_PRESSURE: self.gas_pressure_bar,
-                Variable.COIL_TEMPERATURE: self.coil_temperature_K,
-                Variable.ENGINE_SPEED: self.engine_speed_rpm}[v]
+        return getattr(self, _TERM_FIELD[v])
 
 
 @dataclass(frozen=True)
@@ -193,10 +201,7 @@ class SupervisorInput:
                    None if n is None else float(n))
 
     def value(self, v: Variable) -> float | None:
-        return {Variable.SUPPLY_VOLTAGE: self.u_supply_V,
-                Variable.GAS_PRESSURE: self.p_gas_bar,
-                Variable.COIL_TEMPERATURE: self.coil_temp_K,
-                Variable.ENGINE_SPEED: self.engine_speed_rpm}[v]
+        return getattr(self, _INPUT_FIELD[v])
 
 
 @dataclass(frozen=True)
@@ -241,6 +246,7 @@ class _Channel:
     cycles: int = 0
 
 
+_ORDER = {v: k for k, v in enumerate(Variable)}
 _PAIRS = ((Variable.SUPPLY_VOLTAGE, Variable.COIL_TEMPERATURE),
           (Variable.SUPPLY_VOLTAGE, Variable.GAS_PRESSURE),
           (Variable.GAS_PRESSURE, Variable.COIL_TEMPERATURE))
@@ -328,8 +334,7 @@ class FuzzySupervisor:
         degree = 0.0 if total <= 0 else (keep * cfg.keep + watch * cfg.watch +
                                          reinit * cfg.reinit) / total
         pool = reinit_vars if (degree > cfg.threshold and reinit_vars) else tuple(deltas)
-        order = list(Variable)
-        dominant = max(pool, key=lambda v: (sev[v], -order.index(v)))
+        dominant = max(pool, key=lambda v: (sev[v], -_ORDER[v]))
         name = dominant.value if sev[dominant] > 0 else "none"
         return degree, name, (keep, watch, reinit)
 
