@@ -232,6 +232,18 @@ class _Bounds(Protocol):
     hi: Sequence[float]
 
 
+def _median(values) -> float:
+    """``float(np.median(values))`` of a few floats (the middle value or the
+    mean of the two middle ones; NaN if one is NaN) without numpy's
+    per-call cost, which dominated the hold step."""
+    s = sorted(values)
+    if any(v != v for v in s):
+        return math.nan
+    n = len(s)
+    m = n // 2
+    return float(s[m]) if n % 2 else (s[m - 1] + s[m]) / 2
+
+
 @dataclass(frozen=True)
 class PatternBounds:
     """Box ``lo <= [t_p, t_b] <= hi`` [s] for one brake pulse.
@@ -1009,7 +1021,7 @@ class DFPOptimiser:
         last 64 differences (0 while fewer than 5 are known)."""
         est = 0.0
         if len(self._noise_diffs) >= 5:
-            est = float(np.median(self._noise_diffs)) / (0.6745 * math.sqrt(2.0))
+            est = _median(self._noise_diffs) / (0.6745 * math.sqrt(2.0))
         return max(self._cfg.noise_sigma, est)
 
     def _small_gradient(self, g: np.ndarray, factor: float = 1.0) -> bool:
@@ -1274,13 +1286,13 @@ class DFPOptimiser:
         self._hold_count += 1
         cfg = self._cfg
         drift = (len(self._hold_window) == self._hold_window.maxlen and
-                 float(np.median(self._hold_window)) >
+                 _median(self._hold_window) >
                  cfg.drift_factor * self._hold_ref +
                  max(cfg.spike_floor, cfg.noise_sigmas * self.noise_estimate()))
         if drift:
             # Confirmed by the median: the level moved, accept it as the
             # best point's energy before probing.
-            self._best_f = float(np.median(self._hold_window))
+            self._best_f = _median(self._hold_window)
         if drift or self._hold_count >= self._recheck_every:
             if drift:
                 self._recheck_every = cfg.recheck_interval
