@@ -502,9 +502,9 @@ class Ecu:
 
 
 def warm_up(config: EcuConfig | None = None) -> float:
-    """Compile the plant's integrator (numba; cached on disk after the first
-    run) by stepping a throwaway :class:`Ecu` once; returns the seconds it
-    took. Call it before a bus goes live: on a cold cache the first engine
+    """Compile the plant's integrator and the controller's kernels (numba;
+    cached on disk after the first run) by stepping a throwaway :class:`Ecu`
+    once; returns the seconds it took. Call it before a bus goes live: on a cold cache the first engine
     cycle takes several seconds, and a node blocked that long looks like an
     ECU that does not answer."""
     t0 = time.monotonic()

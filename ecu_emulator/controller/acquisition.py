@@ -21,6 +21,11 @@ Sampling: the Sigma-delta decimation filter's output is taken as the value
 at the sample instant (its group delay of a few samples is constant and
 known on a real board, so it is compensated there and not modelled here).
 The sample instants are the plant trace's, 100 kHz (``SAMPLE_RATE_HZ``).
+
+The quantisation is compiled (``_acquisition_kernel.py``); each channel's
+noise comes in one draw per event, the record's samples first and then the
+idle coil's pre-trigger samples (the order of the seeded streams since the
+first version, so recorded runs stay the same).
 """
 
 from __future__ import annotations

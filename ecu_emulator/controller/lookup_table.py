@@ -18,6 +18,9 @@ closer to its optimum; the original (calibrated) table is kept for
 :meth:`LookupTable.reset`. Files: ``.json`` (readable) or ``.npz``, both with
 the grid, units, source and plant parameter hash.
 
+Single-point look-up and learning, which the controller does every cycle,
+are compiled (``_table_kernel.py``); ``lookup_many`` stays vectorised numpy.
+
 Everything lives in the object; no module-level mutable state.
 """
 

@@ -48,6 +48,10 @@ Where the iron saturates (at the pole with more than ~1.5 A) the gap is
 weakly observable: 15 nWb of flux is then 1 um of lift, which is why the
 quadrature and the drift terms above matter.
 
+The numerical steps are compiled (``_observer_kernel.py``, numba) with
+numpy's rounding, so they give the numbers of the numpy code they replaced;
+this module holds the models, the configuration and the typed results.
+
 The bouncing energy of Eq. 16 is then
 :func:`ecu_emulator.plant.energy.bouncing_energy` of the reconstructed lift,
 the same function and window as Eq. 15 uses for the true lift.
