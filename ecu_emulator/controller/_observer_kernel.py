@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..plant._numpy_exact import first_above, first_at_or_above, interp, median, np_mean
+from ..plant._numpy_exact import first_above, first_at_or_above, interp_at, median, np_mean
 
 #: Drift models (ObserverConfig.drift_model) as kernel codes.
 DRIFT_CHARGE, DRIFT_TIME, DRIFT_TWO_TERM = 0, 1, 2
@@ -271,9 +271,15 @@ def fill_unobservable(t, x, ok):
             m += 1
     for k in range(first):
         x[k] = 0.0
+    # The masked times increase: np.interp's interval found by walking
+    # forward instead of a bisection per sample (the same interval).
+    j = 0
     for k in range(first + 1, n):
         if not ok[k]:
-            x[k] = interp(t[k], tp, xp)
+            v = t[k]
+            while j + 1 < n_ok and tp[j + 1] <= v:
+                j += 1
+            x[k] = interp_at(v, n_ok if v > tp[n_ok - 1] else j, tp, xp)
 
 
 # --------------------------------------------------------------------------
