@@ -24,28 +24,75 @@ def _progress(console: Console) -> Progress:
                     TimeRemainingColumn(), console=console, transient=True)
 
 
-def _open_bus(args: argparse.Namespace, console: Console) -> can.BusABC | None:
-    """The bus from python-can's own arguments, config files and environment."""
+def _bus_config(args: argparse.Namespace) -> dict:
+    """The bus configuration python-can will use (arguments over environment over files)."""
+    given = {k: getattr(args, k) for k in ("interface", "channel", "bitrate")
+             if getattr(args, k, None) is not None}
+    given.update(getattr(args, "bus_kwargs", None) or {})
+    return dict(can.util.load_config(config=given))
+
+
+def _open_bus(args: argparse.Namespace, console: Console, reconnect: bool = False) -> can.BusABC | None:
+    """The bus from python-can's own arguments, config files and environment,
+    refused if its frames could leave this host (``bench_tool.transport``).
+    A ``remote`` channel gets the token (``?token=`` or ``--remote-token-file``)
+    in the form python-can-remote's client sends; with ``reconnect`` a remote
+    bus is re-opened when its server goes away (``bench_tool.reconnect``)."""
+    from .transport import TransportPolicyError, check_loopback_bus, client_channel, read_token_file
     try:
+        config = _bus_config(args)
+        check_loopback_bus(config, getattr(args, "allow_non_loopback", False))
+        if config.get("interface") == "remote":
+            token_file = getattr(args, "remote_token_file", None)
+            token = read_token_file(token_file) if token_file else None
+            args.channel = client_channel(str(config.get("channel") or ""), token)
+    except TransportPolicyError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return None
+    except Exception as exc:  # python-can raises many types for an unusable configuration
+        console.print(f"[red]cannot open the CAN bus: {exc}[/red]")
+        return None
+    try:
+        if reconnect and config.get("interface") == "remote":
+            from .reconnect import ReconnectingBus
+            return ReconnectingBus(lambda: can.cli.create_bus_from_namespace(args))
         return can.cli.create_bus_from_namespace(args)
     except Exception as exc:  # python-can raises many types for an unavailable bus
         console.print(f"[red]cannot open the CAN bus: {exc}[/red]")
         return None
 
 
+def _add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """python-can's bus arguments plus the loopback policy and the remote token."""
+    can.cli.add_bus_arguments(parser)
+    parser.add_argument("--allow-non-loopback", action="store_true",
+                        help="allow a remote bus off this host and udp_multicast with hop_limit > 0")
+    parser.add_argument("--remote-token-file", metavar="PATH",
+                        help="shared secret of the emulator's remote server (file readable "
+                             "by its owner only; or give ?token= in the channel URL)")
+
+
 def _cmd_record(args: argparse.Namespace, console: Console) -> int:
-    from .recording import RecordingError, check_format, record
+    """Record until --duration/--max-frames/Ctrl-C; frames are on disk within 1 s
+    (see ``bench_tool.recording``). Exit 2: the file cannot be created, 1: a
+    write failed part-way (the frames synced before stay readable), 3: no bus."""
+    from .recording import CrashSafeWriter, RecordingError, RecordingWriteError, record
     try:
-        check_format(args.file, for_writing=True)
+        CrashSafeWriter(args.file).abort()   # a bad path fails before the bus is opened
     except RecordingError as exc:
         console.print(f"[red]{exc}[/red]")
         return EXIT_USAGE
-    bus = _open_bus(args, console)
+    bus = _open_bus(args, console, reconnect=True)
     if bus is None:
         return EXIT_NO_ECU
+    stop = _stop_on_sigterm()
     try:
         console.print(f"recording to {args.file} (Ctrl-C to stop)")
-        stats = record(bus, args.file, duration_s=args.duration, max_frames=args.max_frames)
+        stats = record(bus, args.file, stop=stop, duration_s=args.duration,
+                       max_frames=args.max_frames)
+    except RecordingWriteError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_FAILED
     except RecordingError as exc:
         console.print(f"[red]{exc}[/red]")
         return EXIT_USAGE
@@ -58,14 +105,27 @@ def _cmd_record(args: argparse.Namespace, console: Console) -> int:
     return EXIT_OK
 
 
+def _stop_on_sigterm():
+    """An event set by SIGTERM, so a terminated recorder closes its file."""
+    import signal
+    import threading
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    return stop
+
+
 def _read_recording(args: argparse.Namespace, console: Console):
-    """The frames of ``args.file``, or None after one message."""
-    from .recording import RecordingError, read_frames
+    """The frames of ``args.file``, or None after one message; a truncated file
+    (a recorder killed mid-way) gives its complete frames and one warning on stderr."""
+    from .recording import RecordingError, read_recording
     try:
-        return read_frames(args.file)
+        recording = read_recording(args.file)
     except RecordingError as exc:
         console.print(f"[red]{exc}[/red]")
         return None
+    if recording.end_note:
+        print(f"warning: {recording.end_note}", file=sys.stderr)
+    return recording.frames
 
 
 def _cmd_replay(args: argparse.Namespace, console: Console) -> int:
@@ -190,6 +250,8 @@ def _run_client(bus: can.BusABC, args: argparse.Namespace, console: Console, wor
     from .client import BenchClient, BenchError, CommandRejected, NoEcuResponse
     try:
         with BenchClient(bus, args.dbc, response_timeout_s=args.timeout) as client:
+            if hasattr(bus, "on_reconnect"):   # a ReconnectingBus (see _open_bus)
+                bus.on_reconnect = lambda: client.resync("bus reconnected")
             return int(work(client) or 0)
     except NoEcuResponse as exc:
         console.print(f"[red]no ECU answering: {exc}[/red]")
@@ -205,9 +267,9 @@ def _run_client(bus: can.BusABC, args: argparse.Namespace, console: Console, wor
         return EXIT_USAGE
 
 
-def _with_client(args: argparse.Namespace, console: Console, work) -> int:
+def _with_client(args: argparse.Namespace, console: Console, work, reconnect: bool = False) -> int:
     """Open the bus from python-can's arguments and run ``work(client)`` on it."""
-    bus = _open_bus(args, console)
+    bus = _open_bus(args, console, reconnect=reconnect)
     if bus is None:
         return EXIT_NO_ECU
     try:
@@ -327,7 +389,8 @@ def _cmd_monitor(args: argparse.Namespace, console: Console) -> int:
         finally:
             model.stop()
         return EXIT_OK
-    return _embedded(args, console, work) if args.embedded else _with_client(args, console, work)
+    return (_embedded(args, console, work) if args.embedded
+            else _with_client(args, console, work, reconnect=True))
 
 
 def _cmd_interactive(args: argparse.Namespace, console: Console) -> int:
@@ -336,7 +399,8 @@ def _cmd_interactive(args: argparse.Namespace, console: Console) -> int:
     def work(client):
         BenchApp(client, record_path=args.record_to).run()
         return EXIT_OK
-    return _embedded(args, console, work) if args.embedded else _with_client(args, console, work)
+    return (_embedded(args, console, work) if args.embedded
+            else _with_client(args, console, work, reconnect=True))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -354,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--dbc", help="DBC file (default: the project's dbc/cng_injector.dbc)")
         p.add_argument("--timeout", type=float, default=1.5,
                        help="seconds to wait for the ECU before giving up")
-        can.cli.add_bus_arguments(p)
+        _add_bus_arguments(p)
         if embedded:
             p.add_argument("--embedded", action="store_true",
                            help="start an emulator in this process on a virtual bus")
@@ -401,14 +465,14 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("file", help="output: .asc, .blf, .csv, .log, .trc or .mf4 (with asammdf)")
     rec.add_argument("--duration", type=float, help="stop after this many seconds")
     rec.add_argument("--max-frames", type=int, help="stop after this many frames")
-    can.cli.add_bus_arguments(rec)
+    _add_bus_arguments(rec)
     rec.set_defaults(handler=_cmd_record)
 
     rep = sub.add_parser("replay", help="play a recording back onto a bus (python-can's formats)")
     rep.add_argument("file")
     rep.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
     rep.add_argument("--fast", action="store_true", help="as fast as possible")
-    can.cli.add_bus_arguments(rep)
+    _add_bus_arguments(rep)
     rep.set_defaults(handler=_cmd_replay)
 
     dec = sub.add_parser("decode", help="print a recording decoded through the DBC")

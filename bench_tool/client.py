@@ -74,6 +74,10 @@ DBC_FILE_NAME = "cng_injector.dbc"
 T = TypeVar("T")
 
 _FLAG_PREFIX = "ST_F_"
+#: Silence of the ECU [s] after which the bench takes it for a restart (or a
+#: reconnection) and forgets its alive counters: the first valid frame after
+#: a gap is accepted (dbc/README.md). Longer than any cycle time of the DBC.
+ECU_GAP_S = 1.0
 _REJECT_SIGNALS = {"RC_Crc": "crc", "RC_Counter": "counter", "RC_Length": "length",
                    "RC_UnknownId": "unknown_id", "RC_OutOfRange": "out_of_range",
                    "RC_Flood": "flood"}
@@ -405,6 +409,8 @@ class BenchClient:
         self.incomplete_groups = 0
         self._bus_error: Exception | None = None
         self._last_ecu_frame: float | None = None
+        #: (time.monotonic(), text) of each resynchronisation (ECU gap, reconnection)
+        self.link_events: list[tuple[float, str]] = []
 
         self._status: dict[str, Any] | None = None
         self._status_time = 0.0
@@ -792,6 +798,8 @@ class BenchClient:
             if len(data) != 8:
                 self.rx_errors["length"] += 1
                 return
+            if self._last_ecu_frame is not None and now - self._last_ecu_frame > ECU_GAP_S:
+                self._resync_locked(f"ECU silent for {now - self._last_ecu_frame:.1f} s")
             rx = self._rx[spec.frame_id]
             if rx.last_valid is not None and spec.timeout_s > 0 and now - rx.last_valid > spec.timeout_s:
                 rx.last = None
@@ -810,6 +818,32 @@ class BenchClient:
             self._last_ecu_frame = now
             self._apply(spec.name, values, now)
             self._cond.notify_all()
+
+    # ------------------------------------------------- restarts and reconnections
+
+    def resync(self, why: str) -> None:
+        """Forget the ECU's alive counters (after a reconnection of the bus, see
+        ``bench_tool.reconnect``): the next valid frame of each id is accepted."""
+        with self._cond:
+            self._resync_locked(why)
+
+    def _resync_locked(self, why: str) -> None:
+        for rx in self._rx.values():
+            rx.last = None
+        self._last_ecu_frame = None
+        self.link_events.append((self._clock(), why))
+        del self.link_events[:-100]
+        log.warning("E2E counters resynchronised: %s", why)
+
+    @property
+    def link_note(self) -> str | None:
+        """One line about the last resynchronisation, for the dashboard (None if none)."""
+        with self._lock:
+            if not self.link_events:
+                return None
+            t, why = self.link_events[-1]
+            n = len(self.link_events)
+        return f"resynchronised {n}x, last {self._clock() - t:.0f} s ago: {why}"
 
     def _apply(self, name: str, v: dict[str, Any], now: float) -> None:
         if name == "ECU_Status":

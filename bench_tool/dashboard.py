@@ -54,6 +54,7 @@ class Snapshot:
     operating_point: dict
     recording: str | None
     messages: list
+    link: str | None = None
 
 
 @dataclass
@@ -134,7 +135,18 @@ class DashboardModel:
             return Snapshot(latest, {k: list(v) for k, v in self.trends.items()}, self._status,
                             self._status_error, self._rate, dict(self.client.rx_errors),
                             self.client.frames_rx, self.bitrate, dict(self.operating_point),
-                            self.recording, list(self.messages))
+                            self.recording, list(self.messages), _link_note(self.client))
+
+
+def _link_note(client) -> str | None:
+    """The bus link's last event (``bench_tool.reconnect``) and the client's last
+    resynchronisation, or None when nothing happened."""
+    link = getattr(client.bus, "link", None)
+    parts = [link.last_event] if link is not None and link.last_event else []
+    note = getattr(client, "link_note", None)
+    if note:
+        parts.append(note)
+    return "; ".join(parts) or None
 
 
 def _fmt(v, spec: str = ".2e") -> str:
@@ -178,6 +190,8 @@ def render(snap: Snapshot):
                f"{snap.bitrate / 1000:.0f} kbit/s), {snap.frames_rx} frames, errors seen by the bench: "
                f"{snap.rx_errors}")
     parts = [table, ecu, bench, bus]
+    if snap.link:
+        parts.append(Text(f"link: {snap.link}", style="bold yellow"))
     parts += [Text(m, style="dim") for m in snap.messages]
     return Group(*parts)
 

@@ -45,16 +45,17 @@ Exit codes:
 from __future__ import annotations
 
 import argparse
-import ipaddress
 import logging
 import signal
-import socket
 import sys
 import threading
 import time
 
 import can
 import can.cli
+
+from bench_tool.transport import (TransportPolicyError, check_loopback_bus, is_loopback,
+                                  read_token_file, token_matches, token_of_request)
 
 log = logging.getLogger("ecu_emulator.cli")
 
@@ -89,6 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
                         help="serve the emulator's virtual bus to other processes through "
                              "python-can-remote (default %(const)s; port 0 = any free port, "
                              "printed on stdout)")
+    parser.add_argument("--serve-remote-token", metavar="TOKEN",
+                        help="shared secret remote clients must present (URL ?token=, path "
+                             "/token/TOKEN, or header Authorization: Bearer); visible in the "
+                             "process list, prefer --serve-remote-token-file")
+    parser.add_argument("--serve-remote-token-file", metavar="PATH",
+                        help="read the shared secret from PATH (readable by its owner only)")
+    parser.add_argument("--serve-remote-web", action="store_true",
+                        help="also serve python-can-remote's trace web page (off by default)")
     parser.add_argument("--allow-non-loopback", action="store_true",
                         help="allow --serve-remote on a non-loopback address and udp_multicast "
                              "with hop_limit > 0")
@@ -115,16 +124,6 @@ def parse_host_port(text: str) -> tuple[str, int]:
     return host, port
 
 
-def is_loopback(host: str) -> bool:
-    """True if every address ``host`` resolves to is a loopback address."""
-    try:
-        infos = socket.getaddrinfo(host, None, family=socket.AF_INET)
-    except socket.gaierror:
-        return False
-    addresses = {info[4][0] for info in infos}
-    return bool(addresses) and all(ipaddress.ip_address(a).is_loopback for a in addresses)
-
-
 def _effective_bus_config(ns: argparse.Namespace) -> dict:
     """The bus configuration python-can will use (arguments over env over files)."""
     given = {k: getattr(ns, k) for k in ("interface", "channel", "bitrate") if k in ns}
@@ -146,11 +145,15 @@ def check_options(ns: argparse.Namespace) -> dict:
         raise UsageError("--duration must be > 0")
     config = _effective_bus_config(ns)
     interface = config.get("interface")
-    if interface == "udp_multicast" and not ns.allow_non_loopback:
-        hop_limit = config.get("hop_limit")
-        if hop_limit is None or int(hop_limit) != 0:
-            raise UsageError("udp_multicast must stay on this host: add --bus-kwargs hop_limit=0 "
-                             "(or --allow-non-loopback)")
+    try:
+        check_loopback_bus(config, ns.allow_non_loopback)
+    except TransportPolicyError as exc:
+        raise UsageError(str(exc)) from None
+    if ns.serve_remote_token is not None and ns.serve_remote_token_file is not None:
+        raise UsageError("give --serve-remote-token or --serve-remote-token-file, not both")
+    if ns.serve_remote is None and (ns.serve_remote_token or ns.serve_remote_token_file
+                                    or ns.serve_remote_web):
+        raise UsageError("--serve-remote-token/-token-file/-web need --serve-remote")
     if ns.serve_remote is not None:
         if interface != "virtual":
             raise UsageError("--serve-remote serves the emulator's virtual bus: use --interface virtual")
@@ -161,28 +164,74 @@ def check_options(ns: argparse.Namespace) -> dict:
     return config
 
 
-def _remote_server(host: str, port: int, bus_config: dict):
+def _remote_server(host: str, port: int, bus_config: dict, token: str | None = None,
+                   web: bool = False):
     """A python-can-remote server on (host, port) that opens ``bus_config`` per client.
 
-    The stock handler also serves a trace web page from its package folder by
-    joining the raw request path, which lets ``..`` escape the folder; ours
-    refuses such paths.
+    No one in but its own clients: a WebSocket upgrade is refused (403) when
+    its ``Origin`` is present and not a loopback origin of this server's port
+    (a web page in a browser on this PC, which may open ``ws://127.0.0.1``
+    from any site, always sends its own origin), and (401) when ``token`` is
+    set and the request does not present it (forms: ``bench_tool.transport``).
+    The trace web page is served only with ``web``; the stock handler joins
+    the raw request path to its package folder, which lets ``..`` escape it,
+    so such paths are refused.
     """
     from can_remote.server import ClientRequestHandler, RemoteServer
 
-    class SafeHandler(ClientRequestHandler):
-        def send_trace_webpage(self):
+    class GuardedHandler(ClientRequestHandler):
+        def do_GET(self):
+            if self.headers.get("Upgrade", "").lower() != "websocket":
+                self._web_page()
+                return
+            refusal = self._refusal()
+            if refusal is not None:
+                code, why = refusal
+                log.warning("remote server: refused WebSocket upgrade from %s: %s",
+                            self.address_string(), why)
+                self.send_error(code, why)
+                return
+            self.start_websocket()
+
+        def _refusal(self) -> tuple[int, str] | None:
+            origin = self.headers.get("Origin")
+            own = {f"http://{name}:{self.server.server_port}" for name in ("127.0.0.1", "localhost")}
+            if origin is not None and origin.rstrip("/").lower() not in own:
+                return 403, "foreign Origin"
+            if self.server.token is not None and not token_matches(
+                    token_of_request(self.path, self.headers), self.server.token):
+                return 401, "missing or wrong token"
+            return None
+
+        def _web_page(self):
+            if not self.server.web:
+                self.send_error(404, "trace web page off (ecu-emulator --serve-remote-web)")
+                return
             if ".." in self.path or "\\" in self.path or "%" in self.path:
                 self.send_error(404)
                 return
-            super().send_trace_webpage()
+            self.send_trace_webpage()
 
     class Server(RemoteServer):
         allow_reuse_address = True
 
     server = Server(host, port, **bus_config)
-    server.RequestHandlerClass = SafeHandler
+    server.RequestHandlerClass = GuardedHandler
+    server.token = token
+    server.web = web
     return server
+
+
+def _server_token(ns: argparse.Namespace) -> str | None:
+    """The remote server's shared secret from the options (UsageError if unusable)."""
+    if ns.serve_remote_token_file is not None:
+        try:
+            return read_token_file(ns.serve_remote_token_file)
+        except TransportPolicyError as exc:
+            raise UsageError(str(exc)) from None
+    if ns.serve_remote_token is not None and not ns.serve_remote_token.strip():
+        raise UsageError("--serve-remote-token is empty")
+    return ns.serve_remote_token
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -241,7 +290,8 @@ def _run(ns: argparse.Namespace) -> int:
             host, port = parse_host_port(ns.serve_remote)
             channel = getattr(bus, "channel_id", config.get("channel"))
             try:
-                server = _remote_server(host, port, {"interface": "virtual", "channel": channel})
+                server = _remote_server(host, port, {"interface": "virtual", "channel": channel},
+                                        token=_server_token(ns), web=ns.serve_remote_web)
             except OSError as exc:
                 raise BusOpenError(f"cannot serve on {host}:{port}: {exc}") from None
             server_thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
