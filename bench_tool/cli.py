@@ -46,9 +46,8 @@ def _open_bus(args: argparse.Namespace, console: Console, reconnect: bool = Fals
             token_file = getattr(args, "remote_token_file", None)
             token = read_token_file(token_file) if token_file else None
             args.channel = client_channel(str(config.get("channel") or ""), token)
-    except TransportPolicyError as exc:
-        console.print(f"[red]{exc}[/red]")
-        return None
+    except TransportPolicyError:
+        raise                 # a usage error: main() says it and exits 2
     except Exception as exc:  # python-can raises many types for an unusable configuration
         console.print(f"[red]cannot open the CAN bus: {exc}[/red]")
         return None
@@ -498,8 +497,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     console = Console() if sys.stdout.isatty() else Console(width=120)
     args = build_parser().parse_args(argv)
+    from .transport import TransportPolicyError
     try:
         return int(args.handler(args, console) or 0)
+    except TransportPolicyError as exc:
+        console.print(f"[red]{exc}[/red]")
+        return EXIT_USAGE
     except KeyboardInterrupt:
         console.print("interrupted")
         return 130

@@ -55,6 +55,7 @@ class ReconnectingBus(can.BusABC):
         self._open = open_bus
         self._retry_s = retry_s
         self._lock = threading.Lock()
+        self._reconnect_lock = threading.Lock()
         self._inner: can.BusABC | None = open_bus()
         self._next_try = 0.0
         self.on_reconnect = on_reconnect
@@ -77,6 +78,8 @@ class ReconnectingBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         inner = self._inner
+        if inner is None and self._reconnect():   # a send-only user has no receive side to do it
+            inner = self._inner
         if inner is None:
             raise can.CanOperationError(f"bus down since {self._down_for():.1f} s, reconnecting")
         try:
@@ -89,7 +92,7 @@ class ReconnectingBus(can.BusABC):
         with self._lock:
             inner, self._inner = self._inner, None
         if inner is not None:
-            inner.shutdown()
+            _close(inner)
         super().shutdown()
 
     def _down_for(self) -> float:
@@ -108,14 +111,20 @@ class ReconnectingBus(can.BusABC):
                                     f"({type(exc).__name__}: {exc}), reconnecting")
         log.warning("bus lost (%s: %s); reconnecting every %.1f s", type(exc).__name__, exc,
                     self._retry_s)
-        try:
-            inner.shutdown()
-        except Exception:  # noqa: BLE001 - the peer is gone; closing it may fail in any way
-            log.debug("closing the lost bus failed", exc_info=True)
+        _close(inner)
 
     def _reconnect(self) -> bool:
+        """One rate-limited attempt (from whichever thread gets here first)."""
+        if not self._reconnect_lock.acquire(blocking=False):
+            return False
+        try:
+            return self._try_open()
+        finally:
+            self._reconnect_lock.release()
+
+    def _try_open(self) -> bool:
         now = time.monotonic()
-        if now < self._next_try or self._is_shutdown:
+        if self._inner is not None or now < self._next_try or self._is_shutdown:
             return False
         self._next_try = now + self._retry_s
         try:
@@ -133,3 +142,12 @@ class ReconnectingBus(can.BusABC):
         if self.on_reconnect is not None:
             self.on_reconnect()
         return True
+
+
+def _close(bus: can.BusABC) -> None:
+    """Shut a bus down whose peer may be gone (closing it may then fail in any way)."""
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001
+        log.debug("closing the lost bus failed", exc_info=True)
+        bus._is_shutdown = True    # python-can would retry (and warn) when it is collected

@@ -53,6 +53,14 @@ class Child:
             return "(running)"
         return self.proc.stderr.read()
 
+    def wait(self, timeout_s: float = 120.0) -> int:
+        """The exit code once the process ends by itself (killed after ``timeout_s``)."""
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise AssertionError(f"still running after {timeout_s} s") from None
+
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 20.0) -> int:
         """Send ``sig`` (if running) and wait; SIGKILL if it does not end. Returns the exit code."""
         if self.proc.poll() is None:
