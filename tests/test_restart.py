@@ -89,10 +89,12 @@ def test_the_bench_survives_an_emulator_restart(transport, caplog):
 @pytest.mark.parametrize("transport", TRANSPORTS)
 def test_the_emulator_survives_a_bench_restart(transport):
     emu = Emulator(transport=transport)
+    code = None
     try:
         first = bench_tool("monitor", "--plain", "--duration", "600", *emu.bus_args())
         observer_bus = emu.bus()
-        observer = BenchClient(observer_bus, heartbeat=False)
+        # patient: a new emulator process takes seconds to start (JIT warm-up)
+        observer = BenchClient(observer_bus, heartbeat=False, response_timeout_s=120)
         try:
             # the first bench is beating (the ECU sees its heartbeat), then dies
             observer.wait_for(lambda: "HeartbeatLost" not in observer.status().active_flags, 120)
@@ -110,4 +112,5 @@ def test_the_emulator_survives_a_bench_restart(transport):
             observer.close()
             observer_bus.shutdown()
     finally:
-        assert emu.stop() == 0
+        code = emu.stop()
+    assert code == 0, emu.stderr_text()
