@@ -114,11 +114,10 @@ class BenchApp(App):
             self.stop_recording()
 
     def start_recording(self, path: str) -> None:
-        from .recording import RecordingError, check_format
+        from .recording import RecordingError, RecordingListener
         try:
-            check_format(path, for_writing=True)
-            self._recorder = can.Logger(path)
-        except (RecordingError, OSError) as exc:
+            self._recorder = RecordingListener(path)   # on disk within 1 s, readable after a crash
+        except RecordingError as exc:
             self.model.note(f"record: FAILED: {exc}")
             return
         self.client.add_listener(self._recorder)
@@ -128,8 +127,14 @@ class BenchApp(App):
     def stop_recording(self) -> None:
         if self._recorder is None:
             return
+        from .recording import RecordingError
         self.client.remove_listener(self._recorder)
-        self._recorder.stop()
+        try:
+            self._recorder.stop()
+        except RecordingError as exc:
+            self.model.note(f"record: FAILED: {exc}")
+        if self._recorder.error:
+            self.model.note(f"record: FAILED: {self._recorder.error}")
         self.model.note(f"recording stopped: {self.model.recording}")
         self._recorder, self.model.recording = None, None
 

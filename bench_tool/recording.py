@@ -190,6 +190,48 @@ class CrashSafeWriter:
         journal.unlink()
 
 
+class RecordingListener(can.Listener):
+    """A :class:`CrashSafeWriter` as a python-can listener (for a bus another
+    reader owns, e.g. ``BenchClient.add_listener``), synced by its own timer
+    thread every :data:`SYNC_INTERVAL_S`. A write error ends the recording;
+    :attr:`error` then holds its message.
+    """
+
+    def __init__(self, path: str | Path):
+        self.writer = CrashSafeWriter(path)
+        self.error: str | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sync_loop, name="recording-sync", daemon=True)
+        self._thread.start()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self._lock:
+            if self.error is None:
+                self._guard(self.writer.write, msg)
+
+    def _sync_loop(self) -> None:
+        while not self._stop.wait(SYNC_INTERVAL_S):
+            with self._lock:
+                if self.error is None:
+                    self._guard(self.writer.sync)
+
+    def _guard(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except RecordingWriteError as exc:
+            self.error = str(exc)
+            self.writer.abort()
+
+    def stop(self) -> None:
+        """Close the file (RecordingError if the last write fails)."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        with self._lock:
+            if self.error is None:
+                self.writer.close()
+
+
 def record(bus: can.BusABC, path: str | Path, stop: threading.Event | None = None,
            duration_s: float | None = None, max_frames: int | None = None,
            on_frame: Callable[[int], None] | None = None) -> RecordStats:

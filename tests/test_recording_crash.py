@@ -177,3 +177,39 @@ def test_a_full_disk_is_one_message_and_a_non_zero_exit(tmp_path):
             tx.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
             t.join(timeout=0.01)
     assert len(errors) == 1 and "No space left on device" in errors[0], errors
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".csv"])
+def test_a_slow_trickle_of_frames_reaches_the_file_without_closing_it(tmp_path, suffix):
+    """At a few frames in all (far below BLF's 128 KiB container), the frames are
+    readable while the recorder is still open: the sync timer wrote them."""
+    from bench_tool.recording import RecordingListener
+    path = tmp_path / f"slow{suffix}"
+    listener = RecordingListener(path)
+    try:
+        for i in range(3):
+            listener.on_message_received(can.Message(arbitration_id=0x200 + i, data=bytes([i] * 8),
+                                                     is_extended_id=False))
+        deadline = time.monotonic() + 30
+        got: list = []
+        while len(got) < 3 and time.monotonic() < deadline:
+            try:
+                got = read_recording(path).frames
+            except RecordingError:
+                got = []
+            time.sleep(0.05)
+        assert [m.arbitration_id for m in got] == [0x200, 0x201, 0x202]
+    finally:
+        listener.stop()
+    assert read_recording(path).end_note is None
+
+
+@pytest.mark.skipif(importlib.util.find_spec("asammdf") is None, reason="asammdf not installed")
+def test_mf4_recording_round_trip_and_its_journal_is_removed(tmp_path):
+    path = tmp_path / "run.mf4"
+    frames = make_recording(path, n=50)
+    assert not journal_path(path).exists()
+    back = read_recording(path)
+    assert back.end_note is None
+    assert [(m.arbitration_id, bytes(m.data)) for m in back.frames] == \
+        [(m.arbitration_id, bytes(m.data)) for m in frames]

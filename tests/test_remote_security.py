@@ -55,7 +55,7 @@ def token_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def guarded(token_file):
-    emu = Emulator("--serve-remote-token-file", str(token_file), fast=True)
+    emu = Emulator("--serve-remote-token-file", str(token_file))
     yield emu
     emu.stop()
 
@@ -63,7 +63,7 @@ def guarded(token_file):
 @pytest.fixture(scope="module")
 def open_server():
     """No token, trace web page on."""
-    emu = Emulator("--serve-remote-web", fast=True)
+    emu = Emulator("--serve-remote-web")
     yield emu
     emu.stop()
 
