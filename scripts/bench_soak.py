@@ -142,6 +142,13 @@ class Proc:
         self.thread.join(timeout=5)
 
 
+def _send_quietly(bus: can.BusABC, frame_id: int, data: bytes) -> None:
+    try:
+        bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+    except (can.CanError, OSError):
+        pass    # the server dropped the injector: that burst is shorter
+
+
 def _has_frames(path: Path) -> bool:
     """A BLF recording with at least one container synced (more than its 144-byte header)."""
     try:
@@ -217,7 +224,6 @@ class Soak:
         self.log = open(work / "children.log", "a")
         db = cantools.database.load_file(str(find_dbc()))
         self.ecu_ids = {m.frame_id for m in db.messages if "ECU" in m.senders}
-        self.garbage_bus: ReconnectingBus | None = None
         self.peak_rss_kb: dict[str, int] = {}
 
     # children
@@ -261,32 +267,31 @@ class Soak:
                 self.crashes.append(f"emulator exit {self.emulator.proc.returncode} on SIGTERM")
             self.emulator = self.start_emulator()
         elif kind == "garbage":
-            for _ in range(500):
-                self._send_garbage(self.rng.randrange(0x800), bytes(self.rng.randrange(256)
-                                                                    for _ in range(self.rng.randrange(9))))
+            with self._injector() as bus:
+                for _ in range(500):
+                    data = bytes(self.rng.randrange(256) for _ in range(self.rng.randrange(9)))
+                    _send_quietly(bus, self.rng.randrange(0x800), data)
         elif kind == "heartbeat_gap":
             self.bench.proc.send_signal(signal.SIGUSR1)
             time.sleep(2.0)
         elif kind == "flood":
-            t0 = time.monotonic()
-            for i in range(20_000):     # 10,000 frames/s for 2 s, paced in 10 ms slices
-                self._send_garbage(0x7FE, bytes(8))
-                if i % 100 == 99:
-                    wait = t0 + (i + 1) / 10_000 - time.monotonic()
-                    if wait > 0:
-                        time.sleep(wait)
+            with self._injector() as bus:
+                t0 = time.monotonic()
+                for i in range(20_000):     # 10,000 frames/s for 2 s, paced in 10 ms slices
+                    _send_quietly(bus, 0x7FE, bytes(8))
+                    if i % 100 == 99:
+                        wait = t0 + (i + 1) / 10_000 - time.monotonic()
+                        if wait > 0:
+                            time.sleep(wait)
         elif kind == "recorder_kill":
             self.recorder.signal(signal.SIGKILL)
             self.note_peak(self.recorder)
             self.recorder = self.start_recorder()
 
-    def _send_garbage(self, frame_id: int, data: bytes) -> None:
-        if self.garbage_bus is None:
-            self.garbage_bus = ReconnectingBus(lambda: can.Bus(interface="remote", channel=self.url))
-        try:
-            self.garbage_bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
-        except can.CanError:
-            pass    # the emulator restarting: that burst is shorter
+    def _injector(self) -> can.BusABC:
+        """A connection for one burst, closed after it: an idle connection that
+        never reads would make the server queue every frame for it."""
+        return can.Bus(interface="remote", channel=self.url)
 
     def wait_recovered(self, since: float, kind: str = "") -> float | None:
         """When the bench got an acknowledged ping sent after ``since`` (and, after
@@ -313,6 +318,17 @@ class Soak:
                 p.start()
 
     def run(self) -> dict:
+        """The whole soak; the children are stopped however it ends."""
+        try:
+            return self._run()
+        finally:
+            self.stop.set()
+            for p in ("recorder", "bench", "emulator"):
+                proc = getattr(self, p, None)
+                if proc is not None and proc.proc.poll() is None:
+                    proc.signal(signal.SIGKILL)
+
+    def _run(self) -> dict:
         t_begin = time.time()
         self.emulator = self.start_emulator()
         self.watcher = threading.Thread(target=watch, args=(self.url, self.ecu_ids, self.stop, self.watch),
@@ -354,8 +370,6 @@ class Soak:
                 self.crashes.append(f"{p.name} exit {p.proc.returncode} on SIGTERM at the end")
         self.stop.set()
         self.watcher.join(timeout=5)
-        if self.garbage_bus is not None:
-            self.garbage_bus.shutdown()
         return self.summary(t_begin, t_clean, t_end)
 
     def in_window(self, t: float) -> bool:
@@ -450,6 +464,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.minutes > 0.5:
         print("bench_soak: --minutes must be > 0.5", file=sys.stderr)
         return 2
+    signal.signal(signal.SIGTERM, signal.default_int_handler)   # stop the children too
     work = Path(args.work_dir or tempfile.mkdtemp(prefix="bench_soak_"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"soak {args.minutes:g} min, seed {args.seed}, work dir {work}", flush=True)
