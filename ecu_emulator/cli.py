@@ -20,12 +20,28 @@ given comes from python-can's configuration (``CAN_INTERFACE``,
 Loopback only by default: ``--serve-remote`` binds 127.0.0.1 unless told
 otherwise, and any non-loopback address needs ``--allow-non-loopback``;
 ``udp_multicast`` needs ``hop_limit=0`` (frames never leave the host) unless
-``--allow-non-loopback``. (python-can binds its multicast socket on all
-interfaces; with ``hop_limit=0`` nothing is sent off the host.) The remote
-server's trace web page refuses paths with ``..`` (python-can-remote 0.3
-would serve any file the process can read). Each remote client gets its own
-virtual bus on the emulator's channel; the client cannot choose another
-interface or channel.
+``--allow-non-loopback`` (the rules are ``bench_tool.transport``'s, shared
+with the bench tool). (python-can binds its multicast socket on all
+interfaces; with ``hop_limit=0`` nothing is sent off the host.)
+
+No one in but the remote server's own clients: a WebSocket upgrade whose
+``Origin`` is present and not ``http://127.0.0.1:PORT`` or
+``http://localhost:PORT`` is refused (403; a web page in a browser on this
+PC can open ``ws://127.0.0.1:PORT/`` from any site), and with
+``--serve-remote-token-file FILE`` (readable by its owner only) or
+``--serve-remote-token TOKEN`` one that does not present the token is
+refused (401). A client presents it as ``?token=TOKEN``, as a header
+``Authorization: Bearer TOKEN`` or ``X-Can-Token: TOKEN``, or as the path
+``/token/TOKEN`` (python-can-remote's own client sends only its URL's path)::
+
+    ecu-emulator -i virtual -c ecu --serve-remote --serve-remote-token-file ~/.cng-token
+    can.Bus(interface="remote", channel="ws://127.0.0.1:54701/token/SECRET")
+    bench-tool monitor -i remote -c "ws://127.0.0.1:54701/?token=SECRET"
+
+The trace web page is off unless ``--serve-remote-web`` (it refuses paths
+with ``..``: python-can-remote 0.3 would serve any file the process can
+read). Each remote client gets its own virtual bus on the emulator's
+channel; the client cannot choose another interface or channel.
 
 Timing: real time by default (engine cycles follow the engine speed);
 ``--speed X`` runs X times faster (or slower), ``--fast`` as fast as the CPU
