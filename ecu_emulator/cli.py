@@ -193,7 +193,20 @@ def _remote_server(host: str, port: int, bus_config: dict, token: str | None = N
     the raw request path to its package folder, which lets ``..`` escape it,
     so such paths are refused.
     """
-    from can_remote.server import ClientRequestHandler, RemoteServer
+    from can_remote.server import ClientRequestHandler, RemoteServer, RemoteServerProtocol
+    from can_remote.websocket import WebSocket, get_accept_key
+
+    class QuietProtocol(RemoteServerProtocol):
+        """A client that vanishes (killed, unplugged) is one log line, not a
+        traceback from the stock protocol's sending thread."""
+
+        def _send_to_client(self):
+            try:
+                super()._send_to_client()
+            except OSError as exc:
+                log.info("remote client gone (%s)", exc)
+                self.running = False
+                self.bus.shutdown()
 
     class GuardedHandler(ClientRequestHandler):
         def do_GET(self):
@@ -207,7 +220,27 @@ def _remote_server(host: str, port: int, bus_config: dict, token: str | None = N
                             self.address_string(), why)
                 self.send_error(code, why)
                 return
-            self.start_websocket()
+            try:
+                self.start_websocket()
+            except OSError as exc:    # the client vanished while we closed it
+                log.info("remote client %s gone (%s)", self.address_string(), exc)
+
+        def start_websocket(self):
+            """The stock upgrade (python-can-remote 0.3) with :class:`QuietProtocol`."""
+            self.send_response(101)
+            self.send_header("Upgrade", "WebSocket")
+            self.send_header("Connection", "Upgrade")
+            self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
+            offered = [p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")]
+            protocol = "can.binary+json.v1" if "can.binary+json.v1" in offered else "can.json.v1"
+            self.send_header("Sec-WebSocket-Protocol", protocol)
+            self.end_headers()
+            client = QuietProtocol(self.server.config, WebSocket(None, protocol, sock=self.request))
+            self.server.clients.append(client)
+            try:
+                client.run()
+            finally:
+                self.server.clients.remove(client)
 
         def _refusal(self) -> tuple[int, str] | None:
             origin = self.headers.get("Origin")

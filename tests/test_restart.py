@@ -5,8 +5,9 @@
   the client forgets the ECU's alive counters so the new ECU's first valid
   frame is accepted (no counter error), and says so in its log and in the
   dashboard;
-- the emulator survives a bench restart: a bench killed with SIGKILL and a new
-  bench process, which the ECU accepts from its first valid frame on.
+- the emulator survives a bench restart: a bench killed with SIGKILL (no
+  traceback from the remote server) and a new bench process, which the ECU
+  accepts from its first valid frame on.
 """
 
 from __future__ import annotations
@@ -113,4 +114,6 @@ def test_the_emulator_survives_a_bench_restart(transport):
             observer_bus.shutdown()
     finally:
         code = emu.stop()
-    assert code == 0, emu.stderr_text()
+    stderr = emu.stderr_text()
+    assert code == 0, stderr
+    assert "Traceback" not in stderr, stderr    # a vanished bench is a log line at most
