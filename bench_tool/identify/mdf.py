@@ -64,7 +64,7 @@ __all__ = ["MDF_MAGICS", "ChannelRef", "is_mdf", "parse_channel_map", "read_mdf"
 
 #: First bytes of an MDF file (finalised, and as written by a logger still running).
 MDF_MAGICS = (b"MDF     ", b"UnFinMF ")
-_INSTALL_HINT = "reading MDF files needs asammdf: pip install 'cng-injector-bench[mdf]'"
+_INSTALL_HINT = "reading MDF files needs asammdf (a dependency of this package): pip install 'asammdf>=8,<9'"
 
 _INTEGER_COLUMNS = ("event", "drive", "cylinder")
 _SLOW_COLUMNS = ("u_supply_V", "coil_temp_C", "p_gas_bar")
