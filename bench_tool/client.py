@@ -1,7 +1,8 @@
 """Typed bench client of the CAN contract ``dbc/cng_injector.dbc``.
 
-It knows the DBC and python-can only (nothing from ``ecu_emulator``), so the
-same code drives the emulator on a virtual/remote bus and a real ECU on
+It knows the DBC (through :mod:`cng_contract`, the codec, E2E and receive
+rules both sides share) and python-can only, nothing from ``ecu_emulator``, so
+the same code drives the emulator on a virtual/remote bus and a real ECU on
 SocketCAN::
 
     import can
@@ -17,9 +18,12 @@ SocketCAN::
 
 What it does on the bus (dbc/README.md):
 
-- E2E Profile 1A (``autosar-e2e``) on every frame it sends, one alive counter
-  per id; every received frame is checked (CRC, alive counter, length, range,
-  value tables) and bad ones are counted in :attr:`BenchClient.rx_errors`.
+- E2E Profile 1A on every frame it sends, one alive counter per id; every
+  received frame is checked (:class:`cng_contract.Receiver`: id, length, CRC,
+  alive counter, range, value tables) and bad ones are counted by reason in
+  :attr:`BenchClient.rx_errors`. The contract's policy for the bench
+  (:data:`cng_contract.BENCH_POLICY`): a value outside the DBC range raises
+  ``ValueError`` and nothing is sent; enumerations are read as their labels.
 - A background thread sends ``BENCH_Heartbeat`` every ``GenMsgCycleTime``
   and, once :meth:`BenchClient.set_operating_point` was called, the two
   operating-point frames with it. It is our own thread rather than python-can's
@@ -52,53 +56,39 @@ thread. One command at a time (others wait).
 from __future__ import annotations
 
 import logging
-import math
 import os
 import queue
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Mapping, TypeVar
 
 import can
-import cantools
-from e2e import p01
+
+from cng_contract import (
+    BENCH_POLICY,
+    DBC_ENV_VAR,
+    DBC_FILE_NAME,
+    REJECT_SIGNALS,
+    CommandAction,
+    Contract,
+    ControlMode,
+    MessageSpec,
+    Receiver,
+    find_dbc,
+)
+
+__all__ = ["DBC_ENV_VAR", "DBC_FILE_NAME", "Ack", "BenchClient", "BenchError", "CommandRejected",
+           "CycleReport", "CycleStream", "EcuStatus", "InjectionReport", "NoEcuResponse",
+           "PulsePattern", "WaitTimeout", "find_dbc"]
 
 log = logging.getLogger(__name__)
-
-#: Environment variable that overrides the DBC location.
-DBC_ENV_VAR = "CNG_INJECTOR_DBC"
-DBC_FILE_NAME = "cng_injector.dbc"
 
 T = TypeVar("T")
 
 _FLAG_PREFIX = "ST_F_"
-_REJECT_SIGNALS = {"RC_Crc": "crc", "RC_Counter": "counter", "RC_Length": "length",
-                   "RC_UnknownId": "unknown_id", "RC_OutOfRange": "out_of_range",
-                   "RC_Flood": "flood"}
 _TARGETS = {None: "all", 1: "cyl1", 2: "cyl2", 3: "cyl3", 4: "cyl4"}
 _STOPS = {None: "both", "both": "both", "opening": "opening", "closing": "closing"}
-
-
-def find_dbc(path: str | os.PathLike | None = None) -> Path:
-    """Locate the CAN contract.
-
-    Order: ``path``; ``$CNG_INJECTOR_DBC``; ``bench_tool/data/cng_injector.dbc``
-    (package data: a symlink to ``dbc/`` in the repository, the file itself in a
-    wheel); ``<repo>/dbc/cng_injector.dbc``.
-    """
-    if path is not None:
-        candidates = [Path(path)]
-    elif os.environ.get(DBC_ENV_VAR):
-        candidates = [Path(os.environ[DBC_ENV_VAR])]
-    else:
-        here = Path(__file__).resolve().parent
-        candidates = [here / "data" / DBC_FILE_NAME, here.parent / "dbc" / DBC_FILE_NAME]
-    for candidate in candidates:
-        if candidate.is_file():
-            return candidate
-    raise FileNotFoundError("CAN contract not found: " + ", ".join(str(c) for c in candidates))
 
 
 # ----------------------------------------------------------------------------- errors
@@ -206,111 +196,6 @@ class Ack:
     latency_s: float
 
 
-# --------------------------------------------------------------------------- contract
-
-@dataclass
-class _Spec:
-    message: Any
-    name: str
-    frame_id: int
-    sender: str
-    data_id: int
-    max_delta: int
-    send_type: str
-    cycle_s: float
-    delay_s: float
-    timeout_s: float
-    limits: dict[str, tuple[int, int, dict[int, str] | None]]
-
-
-def _attr(db, message, name):
-    definition = db.dbc.attribute_definitions[name]
-    attrs = message.dbc.attributes
-    value = attrs[name].value if name in attrs else definition.default_value
-    if definition.type_name == "ENUM" and isinstance(value, int):
-        value = definition.choices[value]
-    return value
-
-
-class _Contract:
-    def __init__(self, path: Path):
-        self.path = path
-        self.db = cantools.database.load_file(str(path), strict=True)
-        self.protocol_version = int(self.db.dbc.attributes["ProtocolVersion"].value)
-        self.by_id: dict[int, _Spec] = {}
-        self.by_name: dict[str, _Spec] = {}
-        for m in self.db.messages:
-            limits = {}
-            for s in m.signals:
-                lo = math.ceil((s.minimum - s.offset) / s.scale - 1e-9)
-                hi = math.floor((s.maximum - s.offset) / s.scale + 1e-9)
-                choices = {int(k): str(v) for k, v in s.choices.items()} if s.choices else None
-                limits[s.name] = (lo, hi, choices)
-            spec = _Spec(m, m.name, m.frame_id, m.senders[0], int(_attr(self.db, m, "E2EDataID")),
-                         int(_attr(self.db, m, "E2EMaxDeltaCounter")), str(m.send_type),
-                         (m.cycle_time or 0) / 1000.0,
-                         float(_attr(self.db, m, "GenMsgDelayTime")) / 1000.0,
-                         float(_attr(self.db, m, "GenMsgTimeoutTime")) / 1000.0, limits)
-            self.by_id[m.frame_id] = spec
-            self.by_name[m.name] = spec
-
-    def choice_raw(self, message: str, signal: str, label: str) -> int:
-        choices = self.by_name[message].limits[signal][2] or {}
-        for raw, name in choices.items():
-            if name == label:
-                return raw
-        raise ValueError(f"{signal} must be one of {sorted(choices.values())}, not {label!r}")
-
-    def encode(self, name: str, values: Mapping[str, Any], counter: int) -> bytes:
-        """Encode physical values (strict: out of range raises ValueError) and protect."""
-        m = self.by_name[name].message
-        try:
-            data = bytearray(m.encode({**values, "E2E_CRC": 0, "E2E_Counter": counter},
-                                      scaling=True, strict=True))
-        except (cantools.database.EncodeError, KeyError, ValueError) as exc:
-            raise ValueError(f"{name}: {exc}") from None
-        p01.e2e_p01_protect(data, self.by_name[name].data_id,
-                            data_id_mode=p01.E2E_P01_DATAID_BOTH, increment_counter=False)
-        return bytes(data)
-
-    def decode(self, spec: _Spec, data: bytes) -> dict[str, Any] | None:
-        """Physical values (enums as labels), or None if a raw value is out of range."""
-        raw = spec.message.decode(data, decode_choices=False, scaling=False)
-        out: dict[str, Any] = {}
-        for name, r in raw.items():
-            lo, hi, choices = spec.limits[name]
-            r = int(r)
-            if r < lo or r > hi:
-                return None
-            if choices is not None:
-                if r not in choices:
-                    return None
-                out[name] = choices[r]
-            else:
-                sig = spec.message.get_signal_by_name(name)
-                out[name] = r * sig.scale + sig.offset
-        return out
-
-
-class _RxCounter:
-    """The receiver's alive-counter rule of dbc/README.md for one id."""
-
-    __slots__ = ("max_delta", "last", "last_valid")
-
-    def __init__(self, max_delta: int):
-        self.max_delta = max_delta
-        self.last: int | None = None
-        self.last_valid: float | None = None
-
-    def accept(self, counter: int) -> bool:
-        if self.last is None:
-            self.last = counter
-            return True
-        delta = (counter - self.last) % 15
-        self.last = counter
-        return 1 <= delta <= self.max_delta
-
-
 class _Listener(can.Listener):
     def __init__(self, client: "BenchClient"):
         self._client = client
@@ -377,11 +262,11 @@ class BenchClient:
         iterator (the oldest are dropped and counted when a consumer is slow).
     """
 
-    def __init__(self, bus: can.BusABC, dbc_path: str | os.PathLike | None = None, *,
+    def __init__(self, bus: can.BusABC, dbc_path: str | os.PathLike[str] | None = None, *,
                  heartbeat: bool = True, response_timeout_s: float = 1.5,
                  ack_timeout_s: float = 0.3, report_queue: int = 10_000):
         self.bus = bus
-        self.contract = _Contract(find_dbc(dbc_path))
+        self.contract = Contract(dbc_path, policy=BENCH_POLICY)
         self.response_timeout_s = response_timeout_s
         self.ack_timeout_s = ack_timeout_s
         self._report_queue = report_queue
@@ -396,7 +281,7 @@ class BenchClient:
         c = self.contract
         self._tx_counter = {s.frame_id: 0 for s in c.by_id.values() if s.sender == "BENCH"}
         self._last_sent: dict[int, float] = {}
-        self._rx = {s.frame_id: _RxCounter(s.max_delta) for s in c.by_id.values() if s.sender == "ECU"}
+        self._receiver = Receiver(c, "ECU")
         self.rx_errors: dict[str, int] = dict.fromkeys(
             ("unknown_id", "length", "crc", "counter", "out_of_range"), 0)
         self.frames_rx = 0
@@ -494,9 +379,7 @@ class BenchClient:
             if n_engine_rpm is None or t_inj_us is None:
                 raise ValueError("the first operating point needs n_engine_rpm and t_inj_us "
                                  "(0 = engine stopped)")
-            current = {name: {s.name: s.raw_initial * s.scale + s.offset
-                              for s in c.by_name[name].message.signals
-                              if s.name not in ("E2E_CRC", "E2E_Counter")}
+            current = {name: c.initial_values(name)
                        for name in ("BENCH_OpPointEngine", "BENCH_OpPointEnv")}
         new = {k: dict(v) for k, v in current.items()}
         given = {"BENCH_OpPointEngine": {"n_engine_rpm": n_engine_rpm, "t_inj_us": t_inj_us},
@@ -535,8 +418,8 @@ class BenchClient:
     def set_mode(self, mode: str) -> Ack:
         """Switch all cylinders to ``mode``: "closed_loop_2d", "closed_loop_1d",
         "table_only" or "off"."""
-        self.contract.choice_raw("BENCH_Command", "CMD_Mode", mode)
-        return self._command(f"set_mode {mode}", "set_mode", mode=mode)
+        ControlMode.from_label(mode)    # ValueError naming the modes
+        return self._command(f"set_mode {mode}", CommandAction.SET_MODE.label, mode=mode)
 
     def clear_faults(self) -> Ack:
         """Reset the ECU's latched fault flags and reject counters."""
@@ -714,7 +597,7 @@ class BenchClient:
 
     # --------------------------------------------------------------- sending
 
-    def _min_spacing(self, spec: _Spec) -> float:
+    def _min_spacing(self, spec: MessageSpec) -> float:
         """Our spacing per id: the ECU's flood limit plus margin for its receive jitter."""
         if spec.send_type == "Event":
             return spec.delay_s * 1.2 + 0.005
@@ -783,32 +666,15 @@ class BenchClient:
         spec = self.contract.by_id.get(msg.arbitration_id)
         with self._cond:
             self.frames_rx += 1
-            if spec is None or msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
-                self.rx_errors["unknown_id"] += 1
-                return
-            if spec.sender != "ECU":
+            if spec is not None and spec.sender != "ECU":
                 return   # another bench (or our own echo): not for us
-            data = bytes(msg.data)
-            if len(data) != 8:
-                self.rx_errors["length"] += 1
+            verdict = self._receiver.check(msg, now)
+            if verdict.reason is not None:
+                self.rx_errors[verdict.reason] += 1
                 return
-            rx = self._rx[spec.frame_id]
-            if rx.last_valid is not None and spec.timeout_s > 0 and now - rx.last_valid > spec.timeout_s:
-                rx.last = None
-            if not p01.e2e_p01_check(bytearray(data), spec.data_id,
-                                     data_id_mode=p01.E2E_P01_DATAID_BOTH):
-                self.rx_errors["crc"] += 1
-                return
-            rx.last_valid = now
-            if not rx.accept(data[1] & 0x0F):
-                self.rx_errors["counter"] += 1
-                return
-            values = self.contract.decode(spec, data)
-            if values is None:
-                self.rx_errors["out_of_range"] += 1
-                return
+            assert verdict.spec is not None and verdict.values is not None
             self._last_ecu_frame = now
-            self._apply(spec.name, values, now)
+            self._apply(verdict.spec.name, verdict.values, now)
             self._cond.notify_all()
 
     def _apply(self, name: str, v: dict[str, Any], now: float) -> None:
@@ -820,7 +686,7 @@ class BenchClient:
             for i in range(1, 5):
                 self._coil[i] = v[f"T_coil_est_cyl{i}_degC"]
         elif name == "ECU_RejectCounters":
-            for sig, key in _REJECT_SIGNALS.items():
+            for sig, key in REJECT_SIGNALS.items():
                 if sig in v:
                     self._rejects[key] = int(v[sig])
         elif name == "ECU_PulsePattern":

@@ -82,7 +82,7 @@ def run(config: DemoConfig, console: Console) -> int:
     with can.Bus(interface="virtual", channel=channel) as ecu_bus, \
             can.Bus(interface="virtual", channel=channel) as bench_bus, \
             can.Bus(interface="virtual", channel=channel) as rec_bus:
-        ecu = Ecu(EcuConfig(engine_speed_rpm=3000.0), seed=config.seed)
+        ecu = Ecu(EcuConfig(n_engine_rpm=3000.0), seed=config.seed)
         warm_up(ecu.config)   # a fresh clone compiles the plant here, not in the node's first cycle
         node = CanNode(ecu, ecu_bus)
         emulator = threading.Thread(target=node.run, args=(stop,), kwargs={"speed": config.speed},

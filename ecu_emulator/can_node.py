@@ -94,227 +94,61 @@ import os
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import can
-import cantools
-from e2e import p01
+
+from cng_contract import (
+    DBC_ENV_VAR,
+    DBC_FILE_NAME,
+    ECU_POLICY,
+    REJECT_REASONS,
+    AckResult,
+    CommandAction,
+    CommandStop,
+    Contract,
+    EcuState,
+    MessageSpec,
+    Receiver,
+    StatusMode,
+    find_dbc,
+)
 
 from .ecu_types import (
     ControlMode,
     CycleReport,
+    CylinderReport,
     OperatingPointCommand,
     PulsePatternUs,
     UnsafePatternError,
 )
 
+__all__ = ["DBC_ENV_VAR", "DBC_FILE_NAME", "REJECT_REASONS", "CanNode", "DbcContract",
+           "NodeStats", "find_dbc"]
+
 log = logging.getLogger(__name__)
-
-#: Environment variable that overrides the DBC location.
-DBC_ENV_VAR = "CNG_INJECTOR_DBC"
-DBC_FILE_NAME = "cng_injector.dbc"
-
-REJECT_REASONS = ("crc", "counter", "length", "unknown_id", "out_of_range", "flood")
 
 # ST_F_* flags that make the ECU "degraded" (control continues).
 _FAULT_FLAGS = ("CrcError", "CounterError", "FrameRejected", "OpPointTimeout", "Overrun")
 _FLAG_NAMES = ("HeartbeatLost", "CrcError", "CounterError", "FrameRejected",
                "OpPointTimeout", "ProtocolMismatch", "ManualOverride", "Overrun")
 
-ACK_NONE, ACK_ACCEPTED, ACK_REJECTED_INVALID, ACK_REJECTED_STATE = 0, 1, 2, 3
-STATE_INIT, STATE_RUNNING, STATE_DEGRADED, STATE_SAFE = 0, 1, 2, 3
-MODE_MIXED = 4
 
+class DbcContract(Contract):
+    """The contract with the ECU's policy: what it sends is clamped into the DBC
+    range, enumerations are read as raw integers (:data:`cng_contract.ECU_POLICY`)."""
 
-def find_dbc(path: str | os.PathLike | None = None) -> Path:
-    """Locate the CAN contract.
-
-    Order: ``path``; ``$CNG_INJECTOR_DBC``; ``ecu_emulator/data/cng_injector.dbc``
-    (package data: a symlink to ``dbc/`` in the repository, the file itself in a
-    wheel); ``<repo>/dbc/cng_injector.dbc``.
-    Raises ``FileNotFoundError`` naming what was tried.
-    """
-    candidates: list[Path] = []
-    if path is not None:
-        candidates.append(Path(path))
-    elif os.environ.get(DBC_ENV_VAR):
-        candidates.append(Path(os.environ[DBC_ENV_VAR]))
-    else:
-        here = Path(__file__).resolve().parent
-        candidates += [here / "data" / DBC_FILE_NAME, here.parent / "dbc" / DBC_FILE_NAME]
-    for candidate in candidates:
-        if candidate.is_file():
-            return candidate
-    raise FileNotFoundError("CAN contract not found: " + ", ".join(str(c) for c in candidates))
-
-
-# --------------------------------------------------------------------------- contract
-
-@dataclass(frozen=True)
-class _SignalSpec:
-    name: str
-    lo: int                    #: raw minimum
-    hi: int                    #: raw maximum
-    choices: frozenset[int] | None
-    signal: Any                #: the cantools signal
-
-
-@dataclass
-class MessageSpec:
-    """One DBC message with the attributes the E2E/timing rules need (times in s)."""
-
-    message: Any
-    name: str
-    frame_id: int
-    sender: str
-    data_id: int
-    max_delta: int
-    send_type: str
-    cycle_s: float             #: GenMsgCycleTime, 0 if none
-    delay_s: float             #: GenMsgDelayTime, 0 if none
-    timeout_s: float           #: GenMsgTimeoutTime, 0 if none
-    emulator_only: bool
-    signals: tuple[_SignalSpec, ...]
-
-    @property
-    def min_spacing_s(self) -> float:
-        """Receiver's flood limit: GenMsgDelayTime (event) or GenMsgCycleTime/4 (cyclic)."""
-        if self.send_type == "Event":
-            return self.delay_s
-        return self.cycle_s / 4.0
-
-
-def _attr(db, message, name):
-    definition = db.dbc.attribute_definitions[name]
-    attrs = message.dbc.attributes
-    value = attrs[name].value if name in attrs else definition.default_value
-    if definition.type_name == "ENUM" and isinstance(value, int):
-        value = definition.choices[value]
-    return value
-
-
-class DbcContract:
-    """The DBC loaded once (cantools strict) plus per-message E2E/timing specs."""
-
-    def __init__(self, path: str | os.PathLike | None = None):
-        self.path = find_dbc(path)
-        self.db = cantools.database.load_file(str(self.path), strict=True)
-        self.protocol_version = int(self.db.dbc.attributes["ProtocolVersion"].value)
-        self.by_id: dict[int, MessageSpec] = {}
-        self.by_name: dict[str, MessageSpec] = {}
-        for m in self.db.messages:
-            signals = []
-            for s in m.signals:
-                lo = math.ceil((s.minimum - s.offset) / s.scale - 1e-9)
-                hi = math.floor((s.maximum - s.offset) / s.scale + 1e-9)
-                choices = frozenset(int(k) for k in s.choices) if s.choices else None
-                signals.append(_SignalSpec(s.name, lo, hi, choices, s))
-            spec = MessageSpec(
-                message=m, name=m.name, frame_id=m.frame_id, sender=m.senders[0],
-                data_id=int(_attr(self.db, m, "E2EDataID")),
-                max_delta=int(_attr(self.db, m, "E2EMaxDeltaCounter")),
-                send_type=str(m.send_type),
-                cycle_s=(m.cycle_time or 0) / 1000.0,
-                delay_s=float(_attr(self.db, m, "GenMsgDelayTime")) / 1000.0,
-                timeout_s=float(_attr(self.db, m, "GenMsgTimeoutTime")) / 1000.0,
-                emulator_only=_attr(self.db, m, "EmulatorOnly") == "Yes",
-                signals=tuple(signals))
-            self.by_id[m.frame_id] = spec
-            self.by_name[m.name] = spec
-
-    # -- codec -------------------------------------------------------------
-
-    def encode(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
-        """Encode physical ``values`` (clamped to the DBC range) and E2E-protect them.
-
-        Signals not given get their DBC initial value. Multiplexed messages:
-        pass the multiplexer and only that page's signals.
-        """
-        spec = self.by_name[name]
-        m = spec.message
-        full: dict[str, float] = {}
-        for s in spec.signals:
-            sig = s.signal
-            if s.name in ("E2E_CRC", "E2E_Counter"):
-                continue
-            if s.name not in values:
-                if sig.multiplexer_ids:
-                    continue
-                full[s.name] = sig.raw_initial * sig.scale + sig.offset
-                continue
-            v = values[s.name]
-            if s.choices is not None:
-                full[s.name] = int(v)
-                continue
-            v = float(v)
-            if math.isnan(v):
-                v = sig.raw_initial * sig.scale + sig.offset
-            full[s.name] = min(max(v, sig.minimum), sig.maximum)
-        full["E2E_CRC"] = 0
-        full["E2E_Counter"] = counter
-        data = bytearray(m.encode(full, scaling=True, strict=True))
-        p01.e2e_p01_protect(data, spec.data_id, data_id_mode=p01.E2E_P01_DATAID_BOTH,
-                            increment_counter=False)
-        return bytes(data)
-
-    def crc_ok(self, spec: MessageSpec, data: bytes) -> bool:
-        """E2E Profile 1A check: CRC and counter != 15 (not the sequence)."""
-        return p01.e2e_p01_check(bytearray(data), spec.data_id,
-                                 data_id_mode=p01.E2E_P01_DATAID_BOTH)
-
-    def decode_checked(self, spec: MessageSpec, data: bytes) -> tuple[dict[str, float] | None, str]:
-        """Decode ``data``; ``(None, why)`` if a raw value is outside its range or table.
-
-        Returns physical values (enums as their raw integer).
-        """
-        raw = spec.message.decode(data, decode_choices=False, scaling=False)
-        out: dict[str, float] = {}
-        for s in spec.signals:
-            if s.name not in raw:
-                continue  # other multiplexer page
-            r = int(raw[s.name])
-            if r < s.lo or r > s.hi:
-                return None, f"{s.name} raw {r} outside [{s.lo}, {s.hi}]"
-            if s.choices is not None:
-                if r not in s.choices:
-                    return None, f"{s.name} raw {r} not in its value table"
-                out[s.name] = r
-            else:
-                out[s.name] = r * s.signal.scale + s.signal.offset
-        return out, ""
-
-
-class CounterState:
-    """Receiver's alive-counter rule of dbc/README.md for one id (cf. tests/test_dbc.py)."""
-
-    __slots__ = ("max_delta", "last")
-
-    def __init__(self, max_delta: int):
-        self.max_delta = max_delta
-        self.last: int | None = None
-
-    def reset(self) -> None:
-        """Forget the last counter: the next CRC-valid frame is accepted as is."""
-        self.last = None
-
-    def accept(self, counter: int) -> bool:
-        """Feed one CRC-valid frame's counter; True if it is in sequence."""
-        if self.last is None:
-            self.last = counter
-            return True
-        delta = (counter - self.last) % 15
-        self.last = counter
-        return 1 <= delta <= self.max_delta
+    def __init__(self, path: str | os.PathLike[str] | None = None):
+        super().__init__(path, policy=ECU_POLICY)
 
 
 # ------------------------------------------------------------------------- the node
 
 @dataclass
-class _RxState:
-    counter: CounterState
-    last_valid: float | None = None       #: clock of the last CRC-valid frame
-    last_accepted: float | None = None    #: receive time of the last accepted frame (flood check)
+class _FloodState:
+    """Receive step 6 (flood) for one id; steps 1-5 are the contract's :class:`Receiver`."""
+
+    last_accepted: float | None = None    #: receive time of the last accepted frame
     last_accepted_now: float | None = None  #: clock of the last accepted frame
 
 
@@ -368,8 +202,8 @@ class CanNode:
         self.n_cylinders = int(ecu.n_cylinders)
 
         self._t_emu = 0.0
-        self._rx = {spec.frame_id: _RxState(CounterState(spec.max_delta))
-                    for spec in c.by_id.values() if spec.sender == "BENCH"}
+        self._receiver = Receiver(c, "BENCH")
+        self._flood = {fid: _FloodState() for fid in self._receiver.frame_ids}
         self._tx_counter = {spec.frame_id: 0 for spec in c.by_id.values() if spec.sender == "ECU"}
         self._cyclic = [c.by_name[n] for n in ("ECU_Status", "ECU_CoilTemp", "ECU_RejectCounters")]
         self._next_due = {spec.name: 0.0 for spec in self._cyclic}
@@ -393,10 +227,10 @@ class CanNode:
         self._engine_stopped = False
 
         self._ack_seq = 0
-        self._ack_result = ACK_NONE
+        self._ack_result = AckResult.NONE
         self._ack_pending = False
         self._last_event_status: float | None = None
-        self._manual_result: int | None = None
+        self._manual_result: AckResult | None = None
         self._manual = [False] * self.n_cylinders
         self._mode = ControlMode(getattr(ecu, "mode", ControlMode.CLOSED_LOOP_2D))
         self._last_report: CycleReport | None = None
@@ -409,9 +243,9 @@ class CanNode:
             c.by_name["BENCH_OpPointEngine"].frame_id: self._on_op_point,
             c.by_name["BENCH_OpPointEnv"].frame_id: self._on_op_point,
         }
-        if set(self._dispatch) != set(self._rx):
+        if set(self._dispatch) != self._receiver.frame_ids:
             raise ValueError(f"{c.path}: BENCH frames this node does not handle: "
-                             f"{sorted(set(self._rx) - set(self._dispatch))}")
+                             f"{sorted(self._receiver.frame_ids - set(self._dispatch))}")
 
     # ------------------------------------------------------------------ time
 
@@ -546,16 +380,16 @@ class CanNode:
     # ------------------------------------------------------------- state view
 
     @property
-    def ecu_state(self) -> int:
+    def ecu_state(self) -> EcuState:
         """ST_EcuState raw value."""
         if self.heartbeat_lost or self.protocol_mismatch:
-            return STATE_SAFE
+            return EcuState.SAFE_STATE
         if not self._op_seen:
-            return STATE_INIT
+            return EcuState.INIT
         flags = self.flags()
         if any(flags[f] for f in _FAULT_FLAGS):
-            return STATE_DEGRADED
-        return STATE_RUNNING
+            return EcuState.DEGRADED
+        return EcuState.RUNNING
 
     def flags(self) -> dict[str, bool]:
         """The ST_F_* flags (without prefix) as they would be sent now."""
@@ -578,41 +412,36 @@ class CanNode:
         """Check and apply one received frame. Returns the reject reason or None."""
         self.stats.frames_rx += 1
         now = self.now()
-        rx = self._rx.get(msg.arbitration_id)
-        if (rx is None or msg.is_extended_id or msg.is_remote_frame or msg.is_fd
-                or msg.is_error_frame):
-            return self._reject("unknown_id", msg, "not a BENCH frame of the DBC")
-        spec = self.contract.by_id[msg.arbitration_id]
-        data = bytes(msg.data)
-        if msg.dlc != 8 or len(data) != 8:
-            return self._reject("length", msg, f"DLC {msg.dlc}")
-        if rx.last_valid is not None and spec.timeout_s > 0 and now - rx.last_valid > spec.timeout_s:
-            rx.counter.reset()
-        if not self.contract.crc_ok(spec, data):
-            return self._reject("crc", msg, "E2E check failed")
-        rx.last_valid = now
-        counter = data[1] & 0x0F
-        if not rx.counter.accept(counter):
-            return self._reject("counter", msg, f"alive counter {counter}")
-        values, why = self.contract.decode_checked(spec, data)
-        if values is None:
-            reason = self._reject("out_of_range", msg, why)
-            if spec.name == "BENCH_Command":
+        verdict = self._receiver.check(msg, now)
+        spec = verdict.spec
+        if verdict.reason is not None:
+            reason = self._reject(verdict.reason, msg, verdict.why)
+            if reason == "out_of_range" and spec is not None and spec.name == "BENCH_Command":
                 # Still acknowledge, so that the bench gets a clear "rejected".
-                raw = spec.message.decode(data, decode_choices=False, scaling=False)
-                self._ack(int(raw["CMD_SeqNo"]), ACK_REJECTED_INVALID)
+                seq = self.contract.decode_raw(spec, bytes(msg.data))["CMD_SeqNo"]
+                self._ack(seq, AckResult.REJECTED_INVALID)
             return reason
-        t_frame = self._frame_time(msg, now)
-        if rx.last_accepted is not None:
-            spacing = t_frame - rx.last_accepted
-            if spacing < 0 or spacing > 60.0:     # receive clock stepped: trust our own clock
-                spacing = now - (rx.last_accepted_now or now)
-            if spacing < spec.min_spacing_s - 1e-9:
-                return self._reject("flood", msg, f"{spacing * 1e3:.1f} ms after the previous")
-        rx.last_accepted = t_frame
-        rx.last_accepted_now = now
+        assert spec is not None and verdict.values is not None
+        flooded = self._flooded(spec, msg, now)
+        if flooded:
+            return self._reject("flood", msg, flooded)
         self.stats.frames_accepted += 1
-        return self._dispatch[msg.arbitration_id](spec, values, now)
+        return self._dispatch[msg.arbitration_id](spec, verdict.values, now)
+
+    def _flooded(self, spec: MessageSpec, msg: can.Message, now: float) -> str:
+        """Receive step 6: why ``msg`` came too soon after the previous accepted
+        frame of its id, or "" (then it counts as the new previous)."""
+        state = self._flood[spec.frame_id]
+        t_frame = self._frame_time(msg, now)
+        if state.last_accepted is not None:
+            spacing = t_frame - state.last_accepted
+            if spacing < 0 or spacing > 60.0:     # receive clock stepped: trust our own clock
+                spacing = now - (state.last_accepted_now or now)
+            if spacing < spec.min_spacing_s - 1e-9:
+                return f"{spacing * 1e3:.1f} ms after the previous"
+        state.last_accepted = t_frame
+        state.last_accepted_now = now
+        return ""
 
     def _rx_failed(self, exc: Exception) -> None:
         self.stats.rx_errors += 1
@@ -660,11 +489,11 @@ class CanNode:
         if spec.name == "BENCH_OpPointEngine":
             stopped = values["n_engine_rpm"] <= 0 or values["t_inj_us"] <= 0
             # stopped: the Ecu keeps its last running point (it has no "0 rpm")
-            new = {} if stopped else {"engine_speed_rpm": values["n_engine_rpm"],
+            new = {} if stopped else {"n_engine_rpm": values["n_engine_rpm"],
                                       "t_inj_us": values["t_inj_us"]}
         else:
             new = {"u_supply_V": values["U_supply_V"], "p_gas_bar": values["p_gas_bar"],
-                   "coil_temp_C": values["T_coil_degC"]}
+                   "T_coil_degC": values["T_coil_degC"]}
         changed = {k: v for k, v in new.items() if self._op_applied.get(k) != v}
         if changed:
             try:
@@ -690,57 +519,57 @@ class CanNode:
         self.stats.frames_accepted -= 1
         return self._reject("out_of_range", spec.frame_id, why)
 
-    def _on_command(self, spec, values, now) -> None:
+    def _on_command(self, spec: MessageSpec, values: Mapping[str, Any], now: float) -> None:
         self.stats.commands += 1
         seq = int(values["CMD_SeqNo"])
-        action = int(values["CMD_Action"])
+        action = CommandAction(int(values["CMD_Action"]))
         target = int(values["CMD_Target"])
-        stop = int(values["CMD_Stop"])
-        mode = int(values["CMD_Mode"])
-        result = ACK_ACCEPTED
         cylinder = None if target == 0 else target
-        stop_name = {0: None, 1: "opening", 2: "closing"}[stop]
-        safe = self.in_safe_state
+        stop = CommandStop(int(values["CMD_Stop"]))
+        mode = ControlMode(int(values["CMD_Mode"]))
         if cylinder is not None and cylinder > self.n_cylinders:
-            result = ACK_REJECTED_INVALID
-        elif action == 0:      # none: the fence of a manual pattern
-            result = self._manual_result if self._manual_result is not None else ACK_ACCEPTED
-        elif action == 1:      # reinit
-            if safe:
-                result = ACK_REJECTED_STATE
-            else:
-                result = self._call(self.ecu.request_reinit, cylinder, stop_name)
-        elif action == 2:      # set_mode
-            if cylinder is not None or stop_name is not None:
-                result = ACK_REJECTED_INVALID
-            elif safe:
-                result = ACK_REJECTED_STATE
-            else:
-                result = self._call(self.ecu.set_mode, ControlMode(mode))
-                if result == ACK_ACCEPTED:
-                    self._mode = ControlMode(mode)
-        elif action == 3:      # clear_faults
+            result = AckResult.REJECTED_INVALID
+        else:
+            result = self._execute(action, cylinder, stop, mode)
+        self._manual_result = None
+        log.info("command seq %d %s target %d stop %s mode %s -> %s", seq, action.label,
+                 target, stop.label, mode.label, result.label)
+        self._ack(seq, result)
+
+    def _execute(self, action: CommandAction, cylinder: int | None, stop: CommandStop,
+                 mode: ControlMode) -> AckResult:
+        """Run one command (cylinder already checked); its acknowledge result."""
+        stop_name = None if stop is CommandStop.BOTH else stop.label
+        if action is CommandAction.NONE:      # the fence of a manual pattern
+            return self._manual_result if self._manual_result is not None else AckResult.ACCEPTED
+        if action is CommandAction.CLEAR_FAULTS:
             self.counters = dict.fromkeys(REJECT_REASONS, 0)
             self._flag_time.clear()
             self._op_timeout = False
-        self._manual_result = None
-        log.info("command seq %d action %d target %d stop %d mode %d -> %s", seq, action,
-                 target, stop, mode, ("none", "accepted", "rejected_invalid", "rejected_state")[result])
-        self._ack(seq, result)
-        return None
+            return AckResult.ACCEPTED
+        if action is CommandAction.SET_MODE and (cylinder is not None or stop_name is not None):
+            return AckResult.REJECTED_INVALID   # a mode applies to every cylinder and stop
+        if self.in_safe_state:
+            return AckResult.REJECTED_STATE
+        if action is CommandAction.REINIT:
+            return self._call(self.ecu.request_reinit, cylinder, stop_name)
+        result = self._call(self.ecu.set_mode, mode)
+        if result is AckResult.ACCEPTED:
+            self._mode = mode
+        return result
 
-    def _call(self, fn, *args) -> int:
+    def _call(self, fn: Callable[..., Any], *args: Any) -> AckResult:
         try:
             fn(*args)
         except (ValueError, UnsafePatternError) as exc:
             log.warning("%s%r refused: %s", getattr(fn, "__name__", fn), args, exc)
-            return ACK_REJECTED_INVALID
+            return AckResult.REJECTED_INVALID
         except RuntimeError as exc:
             log.warning("%s%r refused in this state: %s", getattr(fn, "__name__", fn), args, exc)
-            return ACK_REJECTED_STATE
-        return ACK_ACCEPTED
+            return AckResult.REJECTED_STATE
+        return AckResult.ACCEPTED
 
-    def _ack(self, seq: int, result: int) -> None:
+    def _ack(self, seq: int, result: AckResult) -> None:
         self._ack_seq, self._ack_result = seq, result
         self._ack_pending = True
         self._service_ack()
@@ -749,16 +578,16 @@ class CanNode:
         target = int(values["MP_Target"])
         cylinder = None if target == 0 else target
         if cylinder is not None and cylinder > self.n_cylinders:
-            self._manual_result = ACK_REJECTED_INVALID
+            self._manual_result = AckResult.REJECTED_INVALID
             return self._reject_semantic(spec, f"no cylinder {cylinder}")
         enable = int(values["MP_Enable"]) == 1
         if not enable:
             self._manual_result = self._call(self.ecu.set_manual_pattern, cylinder, None)
-            if self._manual_result == ACK_ACCEPTED:
+            if self._manual_result == AckResult.ACCEPTED:
                 self._set_manual(cylinder, False)
             return None
         if self.in_safe_state:
-            self._manual_result = ACK_REJECTED_STATE
+            self._manual_result = AckResult.REJECTED_STATE
             log.warning("manual pattern refused in safe state")
             return None
         pattern = PulsePatternUs(values["MP_t_p_o_us"], values["MP_t_b_o_us"],
@@ -766,9 +595,9 @@ class CanNode:
         try:
             self.ecu.set_manual_pattern(cylinder, pattern)
         except (UnsafePatternError, ValueError) as exc:
-            self._manual_result = ACK_REJECTED_INVALID
+            self._manual_result = AckResult.REJECTED_INVALID
             return self._reject_semantic(spec, f"unsafe manual pattern {pattern}: {exc}")
-        self._manual_result = ACK_ACCEPTED
+        self._manual_result = AckResult.ACCEPTED
         self._set_manual(cylinder, True)
         log.info("manual pattern on %s: %s", "all" if cylinder is None else f"cyl{cylinder}", pattern)
         return None
@@ -845,7 +674,7 @@ class CanNode:
                                           "W_close_true": _energy(cr.w_close_true)})
         self._send("ECU_OptimiserState", {
             "Cylinder": cr.cylinder, "EngineCycle": cycle % 65536,
-            "Iter_open": min(int(cr.iteration_open), 255), "Iter_close": min(int(cr.iteration_close), 255),
+            "Iter_open": min(int(cr.iter_open), 255), "Iter_close": min(int(cr.iter_close), 255),
             "OptState_open": int(cr.state_open), "OptState_close": int(cr.state_close),
             "ReinitReason_open": int(cr.reinit_reason_open),
             "ReinitReason_close": int(cr.reinit_reason_close)})
@@ -905,7 +734,7 @@ class CanNode:
         """The ECU_Status signal values as they would be sent now."""
         flags = self.flags()
         if any(self._manual):
-            mode = MODE_MIXED
+            mode = StatusMode.MIXED
         else:
             mode = int(self._mode)
         values: dict[str, float] = {

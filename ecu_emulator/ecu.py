@@ -51,8 +51,8 @@ US = 1e-6
 OPERATING_RANGES = {
     "u_supply_V": (8.0, 18.0),
     "p_gas_bar": (3.0, 15.0),
-    "coil_temp_C": (-40.0, 150.0),
-    "engine_speed_rpm": (500.0, 7000.0),
+    "T_coil_degC": (-40.0, 150.0),
+    "n_engine_rpm": (500.0, 7000.0),
     "t_inj_us": (1000.0, 20000.0),
 }
 
@@ -89,11 +89,11 @@ class ScatterSpec:
 class ThermalModel:
     """How each coil's true temperature evolves.
 
-    ``mode="ramp"``: it moves toward the commanded ``coil_temp_C`` at
+    ``mode="ramp"``: it moves toward the commanded ``T_coil_degC`` at
     ``ramp_K_per_s`` (a warm-up as a set ramp; ``inf`` = a step).
     ``mode="power"``: a first-order model, ``tau dT/dt = T_head + r_th P -
     T`` with ``P`` the coil's mean dissipated power (its events' integral of
-    R i^2 per cycle period) and ``T_head`` the commanded ``coil_temp_C``.
+    R i^2 per cycle period) and ``T_head`` the commanded ``T_coil_degC``.
     Assumptions: ``r_th_K_per_W`` 10 K/W coil to head, ``tau_s`` 60 s (a
     potted coil of some 20 g), i.e. some +30 K at 3 W.
     """
@@ -116,7 +116,7 @@ class EcuConfig:
 
     - ``n_cylinders``, ``firing_order`` (1-based): the paper's A4 1.8 l
       engine, 1-3-4-2.
-    - ``engine_speed_rpm``: 3000 rpm = 25 Hz cycles (Fig. 11);
+    - ``n_engine_rpm``: 3000 rpm = 25 Hz cycles (Fig. 11);
       ``t_inj_us``: the main pulse (the plant's default 4.5 ms);
       ``t_record_after_off_us``: acquisition after switch-off (3.5 ms).
     - ``scatter``, ``noise`` (ADC noise, offsets, gains on/off),
@@ -135,7 +135,7 @@ class EcuConfig:
 
     n_cylinders: int = 4
     firing_order: tuple[int, ...] = (1, 3, 4, 2)
-    engine_speed_rpm: float = 3000.0
+    n_engine_rpm: float = 3000.0
     t_inj_us: float = 4500.0
     t_record_after_off_us: float = 3500.0
     scatter: ScatterSpec = field(default_factory=ScatterSpec)
@@ -159,7 +159,7 @@ class EcuConfig:
                              f"1..{self.n_cylinders}")
         if not 0.0 <= self.gas_ripple_rel < 0.1:
             raise ValueError("gas_ripple_rel must be in [0, 0.1)")
-        _check_range("engine_speed_rpm", self.engine_speed_rpm)
+        _check_range("n_engine_rpm", self.n_engine_rpm)
         _check_range("t_inj_us", self.t_inj_us)
         if not 500.0 <= self.t_record_after_off_us <= 20000.0:
             raise ValueError("t_record_after_off_us must be in [500, 20000] us")
@@ -196,7 +196,7 @@ class Ecu:
         acq_cfg = cfg.acquisition or AcquisitionConfig(noise=cfg.noise)
         self.acquisition = Acquisition(self.n_cylinders, acq_cfg,
                                        seed=int(s_acq.generate_state(1)[0]))
-        self._engine_speed = float(cfg.engine_speed_rpm)
+        self._engine_speed = float(cfg.n_engine_rpm)
         self._t_inj_us = float(cfg.t_inj_us)
         self._u_set = cfg.initial_op.u_supply_V
         self._p_set = cfg.initial_op.p_gas_bar
@@ -242,7 +242,7 @@ class Ecu:
         return self.supervisor.log
 
     @property
-    def engine_speed_rpm(self) -> float:
+    def n_engine_rpm(self) -> float:
         return self._engine_speed
 
     @property
@@ -284,15 +284,15 @@ class Ecu:
                 raise ValueError(f"{name} = {v!r} is not a number") from None
             _check_range(name, v)
             values[name] = v
-        rpm = values.get("engine_speed_rpm", self._engine_speed)
+        rpm = values.get("n_engine_rpm", self._engine_speed)
         t_inj = values.get("t_inj_us", self._t_inj_us)
         self._check_window(t_inj, rpm)
         if "u_supply_V" in values:
             self._u_set = values["u_supply_V"]
         if "p_gas_bar" in values:
             self._p_set = values["p_gas_bar"]
-        if "coil_temp_C" in values:
-            self._t_target = values["coil_temp_C"]
+        if "T_coil_degC" in values:
+            self._t_target = values["T_coil_degC"]
         window_changed = t_inj != self._t_inj_us
         self._engine_speed, self._t_inj_us = rpm, t_inj
         if window_changed:
@@ -431,7 +431,7 @@ class Ecu:
                                         tr))
         status = EcuStatus(mode=self._mode, u_supply_meas_V=float(np.mean(u_meas_all)),
                            p_gas_meas_bar=float(np.mean(p_meas)),
-                           engine_speed_rpm=self._engine_speed, t_inj_us=self._t_inj_us,
+                           n_engine_rpm=self._engine_speed, t_inj_us=self._t_inj_us,
                            manual_override=tuple(c.manual is not None for c in self.controllers),
                            safe_state=self._safe)
         report = CycleReport(cycle=self.cycle, t_s=self.t_s, cylinders=tuple(reports),
@@ -489,7 +489,7 @@ class Ecu:
             cylinder=i + 1, pattern=pattern, w_open=float(w_open), w_close=float(w_close),
             w_open_true=tr.bouncing_energy("pole", ctrl.config.window),
             w_close_true=tr.bouncing_energy("seat", ctrl.config.window),
-            iteration_open=ctrl.iteration("opening"), iteration_close=ctrl.iteration("closing"),
+            iter_open=ctrl.iteration("opening"), iter_close=ctrl.iteration("closing"),
             state_open=ctrl.state("opening"), state_close=ctrl.state("closing"),
             reinit_reason_open=ctrl.reinit_reason("opening"),
             reinit_reason_close=ctrl.reinit_reason("closing"),

@@ -1,52 +1,23 @@
 """The ECU's public vocabulary: modes, optimiser states, reasons, reports.
 
 Shared by ``ecu.py`` (which produces the reports) and ``can_node.py`` (which
-puts them on the bus). The enumeration values are the DBC's value tables
-(``dbc/cng_injector.dbc``), so a report field maps to a raw signal value by
-``.value`` and nothing is translated by hand.
+puts them on the bus). The enumerations are those of
+:mod:`cng_contract.enums` (the DBC's value tables), so a report field maps to
+a raw signal value by ``.value`` and nothing is translated by hand. A quantity
+that crosses the bus has the name of its DBC signal (``n_engine_rpm``,
+``T_coil_degC``, ``iter_open``), on both sides.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import IntEnum
 
+# One definition of each enumeration, checked against the DBC's value tables
+# (cng_contract.enums); re-exported here as the ECU's vocabulary.
+from cng_contract.enums import ControlMode, OptimiserState, ReinitReason
 
-class ControlMode(IntEnum):
-    """Control mode (DBC: CMD_Mode / ST_Mode)."""
-
-    OFF = 0              #: no brake pulses
-    CLOSED_LOOP_2D = 1   #: DFP in (t_p, t_b), the paper's section 5.2
-    CLOSED_LOOP_1D = 2   #: position only, width fixed (end of section 5.2)
-    TABLE_ONLY = 3       #: base values from the look-up table, no optimisation
-
-
-class OptimiserState(IntEnum):
-    """Optimiser state per stop (DBC: OptState_open / OptState_close)."""
-
-    IDLE = 0
-    PRE_INIT = 1
-    GRADIENT = 2
-    LINE_SEARCH = 3
-    CONVERGED = 4
-    REINIT = 5
-    ONE_D = 6
-    TABLE_ONLY = 7
-    OFF = 8
-    MANUAL = 9
-
-
-class ReinitReason(IntEnum):
-    """Why an optimiser was last (re)initialised (DBC: ReinitReason_open / _close)."""
-
-    NONE = 0
-    STARTUP = 1
-    SUPPLY_VOLTAGE = 2
-    GAS_PRESSURE = 3
-    COIL_TEMPERATURE = 4
-    ENGINE_SPEED = 5
-    BENCH_REQUEST = 6
-    FAULT = 7
+__all__ = ["ControlMode", "CycleReport", "CylinderReport", "EcuStatus", "OperatingPointCommand",
+           "OptimiserState", "PulsePatternUs", "ReinitReason", "UnsafePatternError"]
 
 
 class UnsafePatternError(ValueError):
@@ -73,8 +44,8 @@ class OperatingPointCommand:
 
     u_supply_V: float | None = None
     p_gas_bar: float | None = None
-    coil_temp_C: float | None = None
-    engine_speed_rpm: float | None = None
+    T_coil_degC: float | None = None      #: coil (head) temperature [deg C]
+    n_engine_rpm: float | None = None
     t_inj_us: float | None = None
 
 
@@ -88,8 +59,8 @@ class CylinderReport:
     w_close: float                       #: Eq. 16 energy at the closing (observer) [-]
     w_open_true: float                   #: Eq. 15 energy from the true lift (emulator only) [-]
     w_close_true: float
-    iteration_open: int                  #: completed line minimisations since the last reinit
-    iteration_close: int
+    iter_open: int                       #: completed line minimisations since the last reinit
+    iter_close: int
     state_open: OptimiserState
     state_close: OptimiserState
     reinit_reason_open: ReinitReason
@@ -109,7 +80,7 @@ class EcuStatus:
     mode: ControlMode
     u_supply_meas_V: float
     p_gas_meas_bar: float
-    engine_speed_rpm: float
+    n_engine_rpm: float
     t_inj_us: float
     manual_override: tuple[bool, ...]    #: per cylinder
     safe_state: bool = False             #: Ecu.enter_safe_state active (table-only, optimisers frozen)

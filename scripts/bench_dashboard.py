@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     render_ms, stale_ms = [], []
     with can.Bus(interface="virtual", channel=channel) as ecu_bus, \
             can.Bus(interface="virtual", channel=channel) as bench_bus:
-        node = CanNode(Ecu(EcuConfig(engine_speed_rpm=args.rpm), seed=1), ecu_bus)
+        node = CanNode(Ecu(EcuConfig(n_engine_rpm=args.rpm), seed=1), ecu_bus)
         thread = threading.Thread(target=node.run, args=(stop,), kwargs={"speed": 1.0}, daemon=True)
         thread.start()
         with BenchClient(bench_bus) as client:

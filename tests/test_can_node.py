@@ -25,7 +25,7 @@ from e2e import p01
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ecu_emulator.can_node import REJECT_REASONS, CanNode, CounterState, DbcContract, find_dbc
+from ecu_emulator.can_node import REJECT_REASONS, CanNode, DbcContract, find_dbc
 from ecu_emulator.ecu_types import (
     ControlMode, CycleReport, CylinderReport, EcuStatus, OperatingPointCommand, OptimiserState,
     PulsePatternUs, ReinitReason, UnsafePatternError,
@@ -37,17 +37,6 @@ DB = cantools.database.load_file(str(DBC_PATH), strict=True)
 BENCH_IDS = {m.frame_id for m in DB.messages if m.senders == ["BENCH"]}
 HAVE_ECU = importlib.util.find_spec("ecu_emulator.ecu") is not None
 needs_ecu = pytest.mark.skipif(not HAVE_ECU, reason="ecu_emulator/ecu.py not there yet")
-
-
-def _reference_counter_check():
-    """``CounterCheck`` of tests/test_dbc.py, the reference of the alive-counter rule."""
-    spec = importlib.util.spec_from_file_location("cng_ref_test_dbc", REPO / "tests" / "test_dbc.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.CounterCheck
-
-
-REFERENCE_COUNTER_CHECK = _reference_counter_check()
 
 
 # ------------------------------------------------------------------------ test double
@@ -80,13 +69,13 @@ class SpyEcu:
         return 120.0 / self.rpm
 
     def set_operating_point(self, cmd: OperatingPointCommand) -> None:
-        if cmd.engine_speed_rpm is not None and not 200 <= cmd.engine_speed_rpm <= 8000:
-            raise ValueError(f"engine speed {cmd.engine_speed_rpm} rpm out of range")
+        if cmd.n_engine_rpm is not None and not 200 <= cmd.n_engine_rpm <= 8000:
+            raise ValueError(f"engine speed {cmd.n_engine_rpm} rpm out of range")
         if cmd.u_supply_V is not None and cmd.u_supply_V < 6:
             raise ValueError("supply voltage below 6 V")
         self.calls.append(("op", cmd))
-        if cmd.engine_speed_rpm is not None:
-            self.rpm = cmd.engine_speed_rpm
+        if cmd.n_engine_rpm is not None:
+            self.rpm = cmd.n_engine_rpm
 
     def request_reinit(self, cylinder=None, stop=None) -> None:
         self.calls.append(("reinit", cylinder, stop))
@@ -124,7 +113,7 @@ class SpyEcu:
             reports.append(CylinderReport(
                 cylinder=c, pattern=pattern, w_open=self.w[0], w_close=self.w[1],
                 w_open_true=self.w[2], w_close_true=self.w[3],
-                iteration_open=self.iterations[0], iteration_close=self.iterations[1],
+                iter_open=self.iterations[0], iter_close=self.iterations[1],
                 state_open=state, state_close=OptimiserState.LINE_SEARCH,
                 reinit_reason_open=ReinitReason.STARTUP, reinit_reason_close=ReinitReason.NONE,
                 coil_temp_est_C=20.0 + c, impact_velocity_open_m_s=0.4,
@@ -146,7 +135,7 @@ class Bench:
     def __init__(self, bus: can.BusABC):
         self.bus = bus
         self.counters = dict.fromkeys(BENCH_IDS, 0)
-        self.rx_counters: dict[int, CounterState] = {}
+        self.rx_last_counter: dict[int, int] = {}
 
     def frame(self, name: str, values: dict | None = None, *, counter: int | None = None,
               crc_ok: bool = True, raw: dict | None = None) -> can.Message:
@@ -190,8 +179,9 @@ class Bench:
             assert m.senders == ["ECU"] and len(msg.data) == 8 and not msg.is_extended_id
             assert p01.e2e_p01_check(bytearray(msg.data), m.frame_id,
                                      data_id_mode=p01.E2E_P01_DATAID_BOTH), m.name
-            check = self.rx_counters.setdefault(m.frame_id, CounterState(1))
-            assert check.accept(msg.data[1] & 0x0F), f"{m.name}: E2E counter not +1"
+            counter, last = msg.data[1] & 0x0F, self.rx_last_counter.get(m.frame_id)
+            assert last is None or counter == (last + 1) % 15, f"{m.name}: E2E counter not +1"
+            self.rx_last_counter[m.frame_id] = counter
             out.append((m.name, m.decode(msg.data, decode_choices=True)))
         return out
 
@@ -264,14 +254,6 @@ def test_contract_specs_come_from_the_dbc(contract):
     assert contract.by_name["ECU_EnergyTrue"].emulator_only
     assert contract.protocol_version == 1
     assert all(spec.data_id == spec.frame_id for spec in contract.by_id.values())
-
-
-@settings(max_examples=200, deadline=None)
-@given(max_delta=st.integers(1, 14), counters=st.lists(st.integers(0, 14), max_size=60))
-def test_counter_state_matches_the_reference_counter_check(max_delta, counters):
-    ours, ref = CounterState(max_delta), REFERENCE_COUNTER_CHECK(max_delta)
-    for c in counters:
-        assert ours.accept(c) == ref.accept(c)
 
 
 def test_encode_clamps_and_protects(contract):
@@ -557,8 +539,8 @@ def test_a_replayed_heartbeat_starves_the_real_one_and_the_ecu_goes_safe(rig):
 def test_operating_point_applied_on_change_only(rig):
     node, ecu, bench = rig
     ops = [c[1] for c in ecu.calls if c[0] == "op"]
-    assert OperatingPointCommand(engine_speed_rpm=6000.0, t_inj_us=3000.0) in ops
-    assert OperatingPointCommand(u_supply_V=14.0, p_gas_bar=8.0, coil_temp_C=20.0) in ops
+    assert OperatingPointCommand(n_engine_rpm=6000.0, t_inj_us=3000.0) in ops
+    assert OperatingPointCommand(u_supply_V=14.0, p_gas_bar=8.0, T_coil_degC=20.0) in ops
     n = ecu.count("op")
     for _ in range(5):                 # the cyclic repetition changes nothing
         bench.op_point()
@@ -566,7 +548,7 @@ def test_operating_point_applied_on_change_only(rig):
     assert ecu.count("op") == n
     bench.op_point(rpm=4000.0)
     node.advance(5)
-    assert ecu.calls[-1] == ("op", OperatingPointCommand(engine_speed_rpm=4000.0))
+    assert ecu.calls[-1] == ("op", OperatingPointCommand(n_engine_rpm=4000.0))
 
 
 def test_operating_point_refused_by_the_ecu_is_counted_and_kept(rig):

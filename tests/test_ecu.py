@@ -167,8 +167,8 @@ def test_operating_point_validation_names_the_field():
     with pytest.raises(ValueError, match="u_supply_V"):
         ecu.set_operating_point(OperatingPointCommand(u_supply_V=math.nan))
     with pytest.raises(ValueError, match="t_inj_us"):
-        ecu.set_operating_point(OperatingPointCommand(t_inj_us=19000.0, engine_speed_rpm=6000.0))
-    ecu.set_operating_point(OperatingPointCommand(engine_speed_rpm=6000.0, t_inj_us=3000.0))
+        ecu.set_operating_point(OperatingPointCommand(t_inj_us=19000.0, n_engine_rpm=6000.0))
+    ecu.set_operating_point(OperatingPointCommand(n_engine_rpm=6000.0, t_inj_us=3000.0))
     assert ecu.cycle_period_s == pytest.approx(0.02)
     assert ecu.safe_limits_us(1)["t_p_o_us"][1] < 3000.0
 
