@@ -1,10 +1,15 @@
 """The CAN contract in dbc/cng_injector.dbc: structure, documentation, codecs, E2E, bus load.
 
+The E2E and alive-counter tests exercise ``cng_contract`` (the one
+implementation both sides use) against the text of dbc/README.md; the test
+vectors in dbc/e2e_vectors.csv are checked against a CRC-8 written here.
+
 Fast: everything here runs in a few seconds (the C compile is the slowest part).
 """
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import itertools
 import json
@@ -19,13 +24,24 @@ from pathlib import Path
 import cantools
 import canmatrix.formats
 import pytest
-from e2e import p01
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from cng_contract import (
+    AliveCounter,
+    Contract,
+    ContractError,
+    e2e_check,
+    e2e_protect,
+    message_attr,
+)
+from cng_contract.enums import ENUM_SIGNALS
 
 REPO = Path(__file__).resolve().parent.parent
 DBC_PATH = REPO / "dbc" / "cng_injector.dbc"
 BUS_LOAD_PATH = REPO / "scripts" / "bus_load.py"
+VECTORS_PATH = REPO / "dbc" / "e2e_vectors.csv"
+MAKE_VECTORS_PATH = REPO / "scripts" / "make_e2e_vectors.py"
 
 NODES = {"ECU", "BENCH"}
 # Non-enum signals that are pure numbers (CRC, counters, sequence numbers,
@@ -49,14 +65,7 @@ def cm():
     return canmatrix.formats.loadp_flat(str(DBC_PATH))
 
 
-def _attr(db, message, name):
-    """Message attribute value with enum labels resolved, falling back to the default."""
-    definition = db.dbc.attribute_definitions[name]
-    attrs = message.dbc.attributes
-    value = attrs[name].value if name in attrs else definition.default_value
-    if definition.type_name == "ENUM" and isinstance(value, int):
-        value = definition.choices[value]
-    return value
+_attr = message_attr   # message attribute, default and enum labels resolved
 
 
 def _initial(signal):
@@ -298,31 +307,13 @@ def _data_id(db, message):
 def protect(db, message, values, counter):
     """Sender side: encode, put ``counter`` (0..14) in E2E_Counter, fill E2E_CRC."""
     frame = bytearray(message.encode({**values, "E2E_CRC": 0, "E2E_Counter": counter}, strict=True))
-    p01.e2e_p01_protect(frame, _data_id(db, message), data_id_mode=p01.E2E_P01_DATAID_BOTH,
-                        increment_counter=False)
+    e2e_protect(frame, _data_id(db, message))
     return bytes(frame)
 
 
 def crc_ok(db, message, frame):
     """Receiver side, first step: CRC (and counter != 15) check."""
-    return len(frame) == 8 and p01.e2e_p01_check(
-        bytearray(frame), _data_id(db, message), data_id_mode=p01.E2E_P01_DATAID_BOTH)
-
-
-class CounterCheck:
-    """Receiver side, second step: the alive-counter rule of dbc/README.md, per id."""
-
-    def __init__(self, max_delta):
-        self.max_delta = max_delta
-        self.last = None  # None = waiting for first data (start or after timeout)
-
-    def accept(self, counter):
-        if self.last is None:
-            self.last = counter
-            return True
-        delta = (counter - self.last) % 15
-        self.last = counter  # resynchronise on every CRC-valid frame
-        return 1 <= delta <= self.max_delta
+    return len(frame) == 8 and e2e_check(frame, _data_id(db, message))
 
 
 def _sample_values(message):
@@ -338,7 +329,7 @@ def _sample_values(message):
 def test_e2e_accepts_correct_frames_and_counter_wraps(db):
     for m in db.messages:
         values = _sample_values(m)
-        check = CounterCheck(_attr(db, m, "E2EMaxDeltaCounter"))
+        check = AliveCounter(_attr(db, m, "E2EMaxDeltaCounter"))
         for k in range(40):  # wraps 14 -> 0 twice
             frame = protect(db, m, values, k % 15)
             assert frame[1] & 0x0F == k % 15
@@ -368,10 +359,10 @@ def test_e2e_detects_wrong_counter(db):
     # counter 15 is invalid in Profile 1 even with a matching CRC
     invalid = bytearray(frame)
     invalid[1] |= 0x0F
-    p01.e2e_p01_protect(invalid, _data_id(db, m), increment_counter=False)
+    e2e_protect(invalid, _data_id(db, m))
     assert not crc_ok(db, m, bytes(invalid))
     # CRC-valid frames with a repeated or out-of-sequence counter: replay / loss
-    check = CounterCheck(_attr(db, m, "E2EMaxDeltaCounter"))
+    check = AliveCounter(_attr(db, m, "E2EMaxDeltaCounter"))
     assert check.accept(3)
     assert not check.accept(3)            # repeated frame
     assert check.accept(4)                # resynchronised, in sequence
@@ -387,8 +378,8 @@ def test_e2e_frame_of_one_id_never_passes_as_another(db):
         for counter in range(15):
             frame = bytearray(8)
             frame[1] = counter
-            p01.e2e_p01_protect(frame, _data_id(db, a), increment_counter=False)
-            assert not p01.e2e_p01_check(frame, _data_id(db, b)), (a.name, b.name, counter)
+            e2e_protect(frame, _data_id(db, a))
+            assert not e2e_check(frame, _data_id(db, b)), (a.name, b.name, counter)
 
 
 def test_e2e_header_and_data_ids(db):
@@ -402,6 +393,160 @@ def test_e2e_header_and_data_ids(db):
         assert 1 <= _attr(db, m, "E2EMaxDeltaCounter") <= 14
         ids.append(_attr(db, m, "E2EDataID"))
     assert len(set(ids)) == len(ids)
+
+
+# ------------------------------------------------------------------ alive counter rule
+# dbc/README.md, receiver step 4: delta = (counter - last) % 15 accepted if
+# 1 <= delta <= E2EMaxDeltaCounter; every CRC-valid frame becomes the new last;
+# the first frame (start, or after the timeout) is accepted as is.
+
+@pytest.mark.parametrize("max_delta,counters,accepted", [
+    (1, [5, 6, 7, 8], [True, True, True, True]),              # first as is, then +1
+    (1, [13, 14, 0, 1], [True, True, True, True]),            # the wrap 14 -> 0 is +1
+    (1, [3, 3, 4], [True, False, True]),                      # repeated, then resynchronised
+    (2, [3, 5, 8, 9], [True, True, False, True]),             # +2 ok (one lost), +3 not, then +1
+    (2, [14, 1, 2], [True, True, True]),                      # +2 across the wrap (14 -> 1)
+    (3, [0, 14], [True, False]),                              # old frame replayed: delta 14
+    (3, [7, 7, 7], [True, False, False]),                     # a stuck counter stays rejected
+    (14, [0, 14, 13], [True, True, True]),                    # every delta 1..14 allowed
+])
+def test_alive_counter_follows_the_readme(max_delta, counters, accepted):
+    check = AliveCounter(max_delta)
+    assert [check.accept(c) for c in counters] == accepted
+
+
+@settings(max_examples=200, deadline=None)
+@given(max_delta=st.integers(1, 14), start=st.integers(0, 14),
+       steps=st.lists(st.integers(1, 14), min_size=1, max_size=40))
+def test_alive_counter_accepts_exactly_the_steps_up_to_max_delta(max_delta, start, steps):
+    check = AliveCounter(max_delta)
+    assert check.accept(start)           # first frame: accepted as is
+    counter = start
+    for step in steps:
+        counter = (counter + step) % 15
+        assert check.accept(counter) == (step <= max_delta), (counter, step)
+    assert not check.accept(counter)     # the same counter again: repeated
+    check.reset()                        # start-up / timeout: anything goes
+    assert check.accept(counter)
+
+
+# ------------------------------------------------------------------------ E2E vectors
+
+def crc8_0x1d(data: bytes) -> int:
+    """CRC-8 as dbc/README.md states it, written here independently of autosar-e2e:
+    polynomial 0x1D, MSB first, start value 0x00, no final XOR."""
+    crc = 0x00
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc
+
+
+def _vectors():
+    with VECTORS_PATH.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [(int(r["frame_id"], 16), bytes.fromhex(r["payload_hex"])) for r in rows]
+
+
+def test_readme_worked_example_and_crc8_reference():
+    # the worked example of dbc/README.md: BENCH_Heartbeat, Data ID 0x0110
+    assert crc8_0x1d(bytes([0x10, 0x01, 0x10, 0, 0, 0, 0, 0, 0])) == 0xF8
+    assert crc8_0x1d(b"") == 0x00 and crc8_0x1d(b"\x10") == 0xCD   # step 1 of the example
+
+
+def test_e2e_vectors_verify_under_an_independent_crc8(db):
+    vectors = _vectors()
+    assert vectors
+    for frame_id, payload in vectors:
+        m = db.get_message_by_frame_id(frame_id)
+        where = (m.name, payload.hex())
+        assert len(payload) == 8, where
+        data_id = _attr(db, m, "E2EDataID")
+        assert payload[0] == crc8_0x1d(bytes([data_id & 0xFF, data_id >> 8]) + payload[1:]), where
+        assert payload[1] & 0x0F != 15, where
+        m.decode(payload, decode_choices=False)        # a frame of this message
+        # the README's old statement (start 0xFF, final XOR 0xFF) does not hold
+        assert payload[0] != crc8_start_ff_xor_ff(bytes([data_id & 0xFF, data_id >> 8]) + payload[1:])
+
+
+def crc8_start_ff_xor_ff(data: bytes) -> int:
+    """``Crc_CalculateCRC8`` on its own (start 0xFF, final XOR 0xFF): what profile 1A is not."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def test_e2e_vectors_cover_every_message_page_and_the_wrap(db):
+    by_id: dict[int, list[bytes]] = {}
+    for frame_id, payload in _vectors():
+        by_id.setdefault(frame_id, []).append(payload)
+    assert set(by_id) == {m.frame_id for m in db.messages}
+    for m in db.messages:
+        frames = by_id[m.frame_id]
+        assert len(frames) >= 2, m.name
+        counters = [f[1] & 0x0F for f in frames]
+        assert any(a == 14 and b == 0 for a, b in zip(counters, counters[1:])), m.name
+        muxes = [s for s in m.signals if s.is_multiplexer]
+        if muxes:
+            pages = {m.decode(f, decode_choices=False)[muxes[0].name] for f in frames}
+            assert pages == set(muxes[0].choices), m.name
+
+
+def test_e2e_vectors_regenerate_identically(tmp_path):
+    out = tmp_path / "vectors.csv"
+    run = subprocess.run([sys.executable, str(MAKE_VECTORS_PATH), "--out", str(out)],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    assert out.read_bytes() == VECTORS_PATH.read_bytes()
+
+
+# ----------------------------------------------------------------- contract module
+
+def test_enumerations_are_the_dbc_value_tables(db):
+    for enum, signals in ENUM_SIGNALS.items():
+        for message, signal in signals:
+            choices = db.get_message_by_name(message).get_signal_by_name(signal).choices
+            assert {int(k): str(v) for k, v in choices.items()} == \
+                {int(e): e.name.lower() for e in enum}, (enum.__name__, signal)
+
+
+def test_contract_refuses_a_dbc_whose_value_table_differs(tmp_path):
+    text = DBC_PATH.read_text(encoding="ascii")
+    changed = text.replace('VAL_ 531 OptState_open 9 "manual"', 'VAL_ 531 OptState_open 9 "manual_x"')
+    assert changed != text
+    path = tmp_path / "changed.dbc"
+    path.write_text(changed, encoding="ascii")
+    with pytest.raises(ContractError, match="OptState_open"):
+        Contract(path)
+
+
+def test_policies_one_codec_clamp_or_raise_raw_or_labels():
+    from cng_contract import BENCH_POLICY, ECU_POLICY
+    ecu, bench = Contract(DBC_PATH, policy=ECU_POLICY), Contract(DBC_PATH, policy=BENCH_POLICY)
+    values = {"Cylinder": 2, "W_open": 3.0, "W_close": float("nan")}
+    frame = ecu.encode("ECU_Energy", values, 7)               # clamped: 1, NaN -> initial
+    decoded, why = bench.decode(bench.by_name["ECU_Energy"], frame)
+    assert why == "" and decoded["W_open"] == 1.0 and decoded["Cylinder"] == 2
+    with pytest.raises(ContractError, match=r"W_open = 3 outside \[0, 1\]"):
+        bench.encode("ECU_Energy", values, 7)
+    for contract in (ecu, bench):
+        with pytest.raises(ContractError, match="no signal"):
+            contract.encode("ECU_Energy", {"W_opn": 0.5}, 0)
+        with pytest.raises(ContractError, match="CMD_Mode must be one of"):
+            contract.encode("BENCH_Command", {"CMD_Mode": "turbo"}, 0)
+    cmd = bench.encode("BENCH_Command", {"CMD_Action": "set_mode", "CMD_Mode": "table_only",
+                                         "CMD_SeqNo": 9}, 14)
+    spec = ecu.by_name["BENCH_Command"]
+    assert ecu.decode(spec, cmd)[0]["CMD_Mode"] == 3
+    assert bench.decode(spec, cmd)[0]["CMD_Mode"] == "table_only"
+    bad = bytearray(cmd)
+    bad[3] = 0xFF                                  # CMD_Target 7, CMD_Stop 3, CMD_Mode 7
+    e2e_protect(bad, spec.data_id)
+    assert ecu.decode(spec, bytes(bad))[0] is None
 
 
 # --------------------------------------------------------------------------- bus load
@@ -455,15 +600,16 @@ def test_bus_load_cli(tmp_path):
 
 def test_wheel_ships_the_dbc_and_both_packages_find_it_there(tmp_path, monkeypatch):
     """A non-editable install (a wheel, as on a bench PC or a CI runner) has no
-    ``dbc/`` folder beside the packages: both must carry the contract as
-    package data, byte for byte the repository's file, and find it there."""
+    ``dbc/`` folder beside the packages: ``cng_contract``, the one owner of the
+    contract, carries it as package data, byte for byte the repository's file,
+    and both sides load it from there; the bench imports nothing of the emulator."""
     from setuptools import build_meta
 
     src = tmp_path / "src"
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(REPO / name, src / name)
-    for pkg in ("ecu_emulator", "bench_tool", "dbc"):
+    for pkg in ("cng_contract", "ecu_emulator", "bench_tool", "dbc"):
         shutil.copytree(REPO / pkg, src / pkg, symlinks=True,
                         ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     (tmp_path / "wheel").mkdir()
@@ -471,15 +617,18 @@ def test_wheel_ships_the_dbc_and_both_packages_find_it_there(tmp_path, monkeypat
     wheel_name = build_meta.build_wheel(str(tmp_path / "wheel"))
     site = tmp_path / "site"
     with zipfile.ZipFile(tmp_path / "wheel" / wheel_name) as whl:
+        names = whl.namelist()
         whl.extractall(site)
-    for pkg in ("ecu_emulator", "bench_tool"):
-        packaged = site / pkg / "data" / "cng_injector.dbc"
-        assert packaged.read_bytes() == DBC_PATH.read_bytes(), pkg
+    packaged = site / "cng_contract" / "data" / "cng_injector.dbc"
+    assert packaged.read_bytes() == DBC_PATH.read_bytes()
+    assert [n for n in names if n.endswith(".dbc")] == ["cng_contract/data/cng_injector.dbc"]
     env = {k: v for k, v in os.environ.items() if k != "CNG_INJECTOR_DBC"}
     env["PYTHONPATH"] = str(site)
-    code = ("import bench_tool.client as b, ecu_emulator.can_node as e; "
-            "print(b.find_dbc()); print(e.find_dbc())")
+    code = ("import sys, can, bench_tool.client as b; "
+            "print(not any(m.startswith('ecu_emulator') for m in sys.modules)); "
+            "bus = can.Bus(interface='virtual', channel='wheel'); "
+            "c = b.BenchClient(bus, heartbeat=False); print(c.contract.path); c.close(); "
+            "import ecu_emulator.can_node as e; print(e.DbcContract().path)")
     found = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
                            capture_output=True, text=True, check=True).stdout.split()
-    assert found == [str(site / "bench_tool" / "data" / "cng_injector.dbc"),
-                     str(site / "ecu_emulator" / "data" / "cng_injector.dbc")]
+    assert found == ["True", str(packaged), str(packaged)]
