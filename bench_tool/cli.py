@@ -13,6 +13,7 @@ from pathlib import Path
 
 import can
 import can.cli
+import can.util
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -304,13 +305,25 @@ def _embedded(args: argparse.Namespace, console: Console, work) -> int:
             thread.join(timeout=5.0)
 
 
+def _bitrate(args: argparse.Namespace, dbc_bitrate: int) -> int:
+    """Bus bit rate [bit/s]: ``-b``, else python-can's configuration
+    (``CAN_BITRATE``, its config files), else the DBC's ``Baudrate``."""
+    given = getattr(args, "bitrate", None)   # python-can's arguments default to "not given"
+    if given:
+        return int(given)
+    for config in (can.util.load_environment_config(), can.util.load_file_config()):
+        if config.get("bitrate"):
+            return int(config["bitrate"])
+    return dbc_bitrate
+
+
 def _cmd_monitor(args: argparse.Namespace, console: Console) -> int:
     from rich.live import Live
 
     from .dashboard import DashboardModel, render, render_text
 
     def work(client):
-        model = DashboardModel(client, bitrate=float(args.bitrate or 500_000)).start()
+        model = DashboardModel(client, bitrate=float(_bitrate(args, client.contract.bitrate))).start()
         t0 = time.monotonic()
         try:
             if console.is_terminal and not args.plain:
@@ -352,8 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
     def bench_command(name: str, help_text: str, embedded: bool = False) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text)
         p.add_argument("--dbc", help="DBC file (default: the project's dbc/cng_injector.dbc)")
-        p.add_argument("--timeout", type=float, default=1.5,
-                       help="seconds to wait for the ECU before giving up")
+        p.add_argument("--timeout", type=float, default=None,
+                       help="seconds to wait for the ECU before giving up "
+                            "(default: three ECU_Status timeouts of the DBC, 1.5 s)")
         can.cli.add_bus_arguments(p)
         if embedded:
             p.add_argument("--embedded", action="store_true",
@@ -422,13 +436,14 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--dbc")
     plot.add_argument("--out-dir", default="results/plots")
     plot.set_defaults(handler=_cmd_plot)
-    try:
-        from .identify_cli import add_identify_subcommands
-    except ImportError:
-        pass
-    else:
-        add_identify_subcommands(sub)
+    from .identify_cli import add_identify_subcommands
+    add_identify_subcommands(sub)
     return ap
+
+
+_OWN_PACKAGES = ("bench_tool", "ecu_emulator", "cng_contract")
+#: pip names of the dependencies whose import name differs
+_DISTRIBUTIONS = {"e2e": "autosar-e2e", "can": "python-can", "can_remote": "python-can-remote"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -436,6 +451,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.handler(args, console) or 0)
+    except ModuleNotFoundError as exc:
+        if not exc.name or exc.name.split(".")[0] in _OWN_PACKAGES:
+            raise   # a bug here, not a missing dependency: the traceback is the report
+        top = exc.name.split(".")[0]
+        console.print(f"[red]{args.command}: needs the Python package "
+                      f"{_DISTRIBUTIONS.get(top, top)}, which is not installed "
+                      f"(module {exc.name!r} not found)[/red]")
+        return EXIT_USAGE
     except KeyboardInterrupt:
         console.print("interrupted")
         return 130

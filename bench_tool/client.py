@@ -36,7 +36,8 @@ What it does on the bus (dbc/README.md):
 - Commands (``BENCH_Command``) carry a new ``CMD_SeqNo`` and return when
   ``ECU_Status`` echoes it (``ST_CmdAckSeqNo``/``ST_CmdAckResult``); they are
   retried with the same ``SeqNo`` every ``ack_timeout_s`` and give up after
-  ``response_timeout_s`` (default 1.5 s) with :class:`NoEcuResponse`. A result
+  ``response_timeout_s`` (default from the DBC: three ``ECU_Status``
+  timeouts, 1.5 s) with :class:`NoEcuResponse`. A result
   other than ``accepted`` raises :class:`CommandRejected`. Frames of one id are
   spaced by at least ``GenMsgDelayTime`` plus a margin, so the ECU's flood
   check never fires on the bench's own requests.
@@ -256,19 +257,26 @@ class BenchClient:
     :param dbc_path: explicit DBC path, else :func:`find_dbc`.
     :param heartbeat: start the heartbeat thread at once (see :meth:`start_heartbeat`).
     :param response_timeout_s: how long a request waits for the ECU before
-        :class:`NoEcuResponse` (also: no frame at all for this long while waiting).
-    :param ack_timeout_s: time between retries of an unacknowledged command.
+        :class:`NoEcuResponse` (also: no frame at all for this long while waiting);
+        default three ``ECU_Status`` ``GenMsgTimeoutTime`` of the DBC (1.5 s).
+    :param ack_timeout_s: time between retries of an unacknowledged command;
+        default three ``ECU_Status`` ``GenMsgCycleTime`` (0.3 s).
     :param report_queue: maximum engine cycles buffered per :meth:`cycle_reports`
         iterator (the oldest are dropped and counted when a consumer is slow).
     """
 
     def __init__(self, bus: can.BusABC, dbc_path: str | os.PathLike[str] | None = None, *,
-                 heartbeat: bool = True, response_timeout_s: float = 1.5,
-                 ack_timeout_s: float = 0.3, report_queue: int = 10_000):
+                 heartbeat: bool = True, response_timeout_s: float | None = None,
+                 ack_timeout_s: float | None = None, report_queue: int = 10_000):
         self.bus = bus
         self.contract = Contract(dbc_path, policy=BENCH_POLICY)
-        self.response_timeout_s = response_timeout_s
-        self.ack_timeout_s = ack_timeout_s
+        status = self.contract.by_name["ECU_Status"]
+        # Defaults from the DBC: a request may take three status timeouts, and
+        # a retry waits three status cycles for its acknowledge (a lost frame
+        # or two, and the ECU's spacing of event statuses, fit in).
+        self.response_timeout_s = (3.0 * status.timeout_s if response_timeout_s is None
+                                   else response_timeout_s)
+        self.ack_timeout_s = 3.0 * status.cycle_s if ack_timeout_s is None else ack_timeout_s
         self._report_queue = report_queue
         self._clock = time.monotonic
         self._t0 = self._clock()
