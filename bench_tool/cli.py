@@ -288,13 +288,15 @@ def _embedded(args: argparse.Namespace, console: Console, work) -> int:
     import uuid
 
     from ecu_emulator.can_node import CanNode
-    from ecu_emulator.ecu import Ecu, EcuConfig
+    from ecu_emulator.ecu import Ecu, EcuConfig, warm_up
 
     channel = f"bench-embedded-{uuid.uuid4().hex[:8]}"
     stop = threading.Event()
+    config = EcuConfig()
+    warm_up(config)   # else the first engine cycle (numba) can outlast the bench's timeout
     with can.Bus(interface="virtual", channel=channel) as ecu_bus, \
             can.Bus(interface="virtual", channel=channel) as bench_bus:
-        node = CanNode(Ecu(EcuConfig(), seed=args.seed), ecu_bus)
+        node = CanNode(Ecu(config, seed=args.seed), ecu_bus)
         thread = threading.Thread(target=node.run, args=(stop,), kwargs={"speed": args.speed},
                                   daemon=True)
         thread.start()

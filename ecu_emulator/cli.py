@@ -166,9 +166,27 @@ def _remote_server(host: str, port: int, bus_config: dict):
 
     The stock handler also serves a trace web page from its package folder by
     joining the raw request path, which lets ``..`` escape the folder; ours
-    refuses such paths.
+    refuses such paths. A client that goes away without closing (a tool
+    killed or quit) ends its connection with one log line instead of the
+    stock protocol's tracebacks, and its bus is shut down.
     """
-    from can_remote.server import ClientRequestHandler, RemoteServer
+    from can_remote.server import ClientRequestHandler, RemoteServer, RemoteServerProtocol
+    from can_remote.websocket import WebSocket, get_accept_key
+
+    class QuietProtocol(RemoteServerProtocol):
+        def send_msg(self, msg):
+            try:
+                super().send_msg(msg)
+            except OSError as exc:    # BrokenPipe, ConnectionReset: the client is gone
+                if self.running:
+                    log.info("remote client gone: %s", exc)
+                self.running = False
+
+        def terminate(self, exc):
+            try:
+                super().terminate(exc)
+            except OSError:           # closing a socket the peer already reset
+                pass
 
     class SafeHandler(ClientRequestHandler):
         def send_trace_webpage(self):
@@ -176,6 +194,24 @@ def _remote_server(host: str, port: int, bus_config: dict):
                 self.send_error(404)
                 return
             super().send_trace_webpage()
+
+        def start_websocket(self):
+            # the stock handshake (can_remote 0.3), with QuietProtocol
+            self.send_response(101)
+            self.send_header("Upgrade", "WebSocket")
+            self.send_header("Connection", "Upgrade")
+            self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
+            offered = [p.strip() for p in self.headers.get("Sec-WebSocket-Protocol",
+                                                           "can.json.v1").split(",")]
+            name = "can.binary+json.v1" if "can.binary+json.v1" in offered else "can.json.v1"
+            self.send_header("Sec-WebSocket-Protocol", name)
+            self.end_headers()
+            protocol = QuietProtocol(self.server.config, WebSocket(None, name, sock=self.request))
+            self.server.clients.append(protocol)
+            try:
+                protocol.run()
+            finally:
+                self.server.clients.remove(protocol)
 
     class Server(RemoteServer):
         allow_reuse_address = True
