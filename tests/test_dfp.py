@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ecu_emulator.controller.dfp import (DFPConfig, DFPOptimiser, OptimiserState, PatternBounds,
+from ecu_emulator.controller.dfp import (DFPConfig, DFPOptimiser, DFPState, PatternBounds,
                                          SearchMode, dfp_direction, dfp_minimise, dfp_update)
 
 US = 1e-6
@@ -143,10 +143,10 @@ def test_dfp_metric_becomes_inverse_hessian_but_literal_eq22_does_not():
 
 def test_first_ask_is_the_start_point_and_states():
     opt = DFPOptimiser(Y0, BOX)
-    assert opt.state is OptimiserState.PRE_INIT
+    assert opt.state is DFPState.PRE_INIT
     np.testing.assert_allclose(opt.ask(), Y0)
     np.testing.assert_allclose(opt.ask(), Y0)          # idempotent until tell
-    assert opt.state is OptimiserState.GRADIENT
+    assert opt.state is DFPState.GRADIENT
     opt.tell(quad(Y0))
     assert opt.n_measurements == 1
     assert opt.best_W == pytest.approx(quad(Y0))
@@ -169,7 +169,7 @@ def test_reset_between_ask_and_tell_discards_the_stale_tell():
     opt.reset((300 * US, 100 * US))
     opt.tell(123.0)                                      # belongs to the old pattern
     assert opt.n_stale == 1
-    assert opt.state is OptimiserState.PRE_INIT
+    assert opt.state is DFPState.PRE_INIT
     np.testing.assert_allclose(opt.ask(), (300 * US, 100 * US))
     assert opt.iteration == 0 and math.isinf(opt.best_W)
 
@@ -184,11 +184,11 @@ def test_ask_tell_quadratic_first_pass_reaches_minimum():
         opt.tell(quad(y))
         if opt.passes == 1 and base_after_pass is None:
             base_after_pass = np.array(opt.snapshot().y_j)
-        if opt.state is OptimiserState.CONVERGED:
+        if opt.state is DFPState.CONVERGED:
             break
     assert base_after_pass is not None
     np.testing.assert_allclose(units(base_after_pass), units(Y_STAR), atol=1e-6)
-    assert opt.state is OptimiserState.CONVERGED
+    assert opt.state is DFPState.CONVERGED
     assert opt.iteration == 2 and opt.passes == 1
     assert opt.n_measurements <= 22           # 5 + 4 + 5 + 3 + 4 (+ hold)
     np.testing.assert_allclose(units(opt.best_y), units(Y_STAR), atol=1e-6)
@@ -201,7 +201,7 @@ def test_ask_tell_quadratic_converges_with_default_step_bound(scheme, budget):
     for _ in range(200):
         y = opt.ask()
         opt.tell(quad(y))
-        if n_conv is None and opt.state is OptimiserState.CONVERGED:
+        if n_conv is None and opt.state is DFPState.CONVERGED:
             n_conv = opt.n_measurements
     assert n_conv is not None and n_conv <= budget
     assert np.linalg.norm(units(opt.best_y - Y_STAR)) < 0.05
@@ -218,7 +218,7 @@ def test_ask_tell_converges_on_curved_valley(weight, size, budget, W_tol, dist_t
     for _ in range(300):
         y = opt.ask()
         opt.tell(f(y))
-        if n_conv is None and opt.state is OptimiserState.CONVERGED:
+        if n_conv is None and opt.state is DFPState.CONVERGED:
             n_conv = opt.n_measurements
     assert n_conv is not None and n_conv <= budget
     assert f(opt.best_y) < 0.5 + W_tol
@@ -237,7 +237,7 @@ def test_noisy_quadratic_converges_near_minimum(seed):
 def test_converged_optimiser_holds_and_rechecks_rarely():
     opt = DFPOptimiser(Y0, BOX)
     drive(opt, quad, 40)
-    assert opt.state is OptimiserState.CONVERGED
+    assert opt.state is DFPState.CONVERGED
     asks = []
     for _ in range(600):
         y = opt.ask()
@@ -251,7 +251,7 @@ def test_converged_optimiser_holds_and_rechecks_rarely():
 def test_drift_of_held_energy_triggers_recheck_and_follows_the_minimum():
     opt = DFPOptimiser(Y0, BOX)
     drive(opt, quad, 40)
-    assert opt.state is OptimiserState.CONVERGED
+    assert opt.state is DFPState.CONVERGED
     moved = Y_STAR + np.array([30 * US, -10 * US])
     drive(opt, lambda y: quad(y, y_star=moved), 80)
     assert np.linalg.norm(units(opt.best_y - moved)) < 0.1
@@ -280,7 +280,7 @@ def test_each_line_search_step_is_bounded():
     rec = []
     drive(DFPOptimiser(Y0, BOX, cfg), steep, 80, record=rec)
     for y, state, y_j in rec:
-        if state is OptimiserState.LINE_SEARCH:
+        if state is DFPState.LINE_SEARCH:
             assert np.linalg.norm(units(y - np.array(y_j))) <= cfg.max_step * (1 + 1e-9)
 
 
@@ -290,7 +290,7 @@ def test_spiked_new_point_is_taken_back():
     # as a base point.
     for _ in range(50):
         snap = opt.snapshot()
-        if (opt.iteration >= 1 and opt.state is OptimiserState.GRADIENT
+        if (opt.iteration >= 1 and opt.state is DFPState.GRADIENT
                 and snap.next_y == snap.y_j):
             break
         opt.tell(quad(opt.ask()))
@@ -322,10 +322,10 @@ def test_one_d_mode_changes_only_t_p():
     rec, n_conv = [], None
     for _ in range(60):
         drive(opt, quad, 1, record=rec)
-        if n_conv is None and opt.state is OptimiserState.CONVERGED:
+        if n_conv is None and opt.state is DFPState.CONVERGED:
             n_conv = opt.n_measurements
     assert {float(y[1]) for y, _, _ in rec} == {Y0[1]}
-    assert opt.state is OptimiserState.CONVERGED
+    assert opt.state is DFPState.CONVERGED
     assert n_conv is not None and n_conv <= 15
     # 1-D minimum with t_b fixed: dz_p = -H_pb/H_pp dz_b.
     dz_b = (Y0[1] - Y_STAR[1]) / UNIT
@@ -364,7 +364,7 @@ def test_snapshot_is_read_only_and_json_ready():
         snap.best_W = 0.0                                # frozen dataclass
     d = snap.as_dict()
     json.dumps(d)
-    assert d["n_measurements"] == 12 and d["state"] in {s.value for s in OptimiserState}
+    assert d["n_measurements"] == 12 and d["state"] in {s.value for s in DFPState}
 
 
 # ------------------------------------------------------------- property tests
@@ -397,11 +397,11 @@ def test_property_single_spike_does_not_move_a_converged_best(at, factor):
     """After convergence one spike (misfire) anywhere in the next cycles -
     hold, recheck probes, line search - never moves the best pattern."""
     opt = drive(DFPOptimiser(Y0, BOX), quad, 40)
-    assert opt.state is OptimiserState.CONVERGED
+    assert opt.state is DFPState.CONVERGED
     best = opt.best_y.copy()
     drive(opt, quad, 200, spikes={at: factor})
     np.testing.assert_allclose(units(opt.best_y), units(best), atol=0.05)
-    assert opt.state is OptimiserState.CONVERGED
+    assert opt.state is DFPState.CONVERGED
 
 
 @settings(max_examples=30, deadline=None)

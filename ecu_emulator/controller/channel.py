@@ -69,7 +69,7 @@ from ..plant.energy import EnergyWindow
 from ..plant.parameters import InjectorParameters, default_injector
 from .acquisition import SampledEvent
 from .dfp import DFPConfig, DFPOptimiser, PatternBounds, SearchMode
-from .dfp import OptimiserState as DFPState
+from .dfp import DFPState
 from .lookup_table import LookupTable, Stop
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
                        TemperatureObserver, TemperatureObserverConfig, motion_onset)

@@ -97,7 +97,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 __all__ = (
-    "DFPConfig", "DFPOptimiser", "DFPSnapshot", "DFPTrace", "OptimiserState",
+    "DFPConfig", "DFPOptimiser", "DFPSnapshot", "DFPTrace", "DFPState",
     "PatternBounds", "SearchMode", "dfp_direction", "dfp_minimise", "dfp_update",
 )
 
@@ -203,8 +203,9 @@ def dfp_minimise(grad: Callable[[np.ndarray], np.ndarray],
 # Configuration, bounds, enums
 # --------------------------------------------------------------------------
 
-class OptimiserState(Enum):
-    """What the optimiser is doing in the cycle it asks for.
+class DFPState(Enum):
+    """What the optimiser is doing in the cycle it asks for (its own phases;
+    the state the ECU reports is :class:`cng_contract.enums.OptimiserState`).
 
     Reported on the bus (DBC value table OptState) as: PRE_INIT ->
     pre_init, GRADIENT -> gradient, LINE_SEARCH -> line_search, CONVERGED ->
@@ -393,7 +394,7 @@ class DFPSnapshot:
     base point of the optimisation step (section 5.2), ``iteration`` the
     completed line minimisations and ``passes`` the completed passes."""
 
-    state: OptimiserState
+    state: DFPState
     mode: SearchMode
     next_y: tuple[float, float]
     y_j: tuple[float, float]
@@ -628,8 +629,8 @@ class DFPOptimiser:
         return self._cfg
 
     @property
-    def state(self) -> OptimiserState:
-        """Current :class:`OptimiserState`."""
+    def state(self) -> DFPState:
+        """Current :class:`DFPState`."""
         return self._state
 
     @property
@@ -672,8 +673,8 @@ class DFPOptimiser:
         start point given outside the box, and ``n_clipped`` counts asks
         where it changed the point).
         """
-        if self._state is OptimiserState.PRE_INIT:
-            self._state = OptimiserState.GRADIENT
+        if self._state is DFPState.PRE_INIT:
+            self._state = DFPState.GRADIENT
         z = self._req.z
         zc = np.minimum(np.maximum(z, self._lo), self._hi)
         if not self._asked and not np.array_equal(zc, z):
@@ -705,11 +706,11 @@ class DFPOptimiser:
         if not math.isfinite(self._W_start):
             self._W_start = W
         req = self._req
-        if self._state in (OptimiserState.GRADIENT, OptimiserState.RECHECK):
+        if self._state in (DFPState.GRADIENT, DFPState.RECHECK):
             self._tell_gradient(req, W)
-        elif self._state is OptimiserState.LINE_SEARCH:
+        elif self._state is DFPState.LINE_SEARCH:
             self._tell_line_search(req, W)
-        elif self._state is OptimiserState.CONVERGED:
+        elif self._state is DFPState.CONVERGED:
             self._tell_hold(req, W)
         else:  # pragma: no cover - PRE_INIT is left by ask()
             raise RuntimeError(f"tell() in state {self._state}")
@@ -741,7 +742,7 @@ class DFPOptimiser:
         self._recheck_ref: float | None = None   # best_W when the running recheck began
         self._g = np.zeros(2)
         self._restart_at(self._best_z, f=None, fresh_step=self._cfg.initial_step)
-        self._state = OptimiserState.PRE_INIT
+        self._state = DFPState.PRE_INIT
         # The start point itself counts as clipped if it was outside the box.
         if not np.array_equal(self._best_z, z0):
             self.n_clipped += 1
@@ -778,7 +779,7 @@ class DFPOptimiser:
             # A coordinate froze or thawed: C has the wrong size, restart.
             self._restart_at(self._best_z, f=f, fresh_step=self._cfg.initial_step)
             return
-        if self._state is OptimiserState.CONVERGED:
+        if self._state is DFPState.CONVERGED:
             return
         if not np.array_equal(self._clip(self._req.z), self._req.z) or \
                 not np.array_equal(self._clip(self._z), self._z):
@@ -899,11 +900,11 @@ class DFPOptimiser:
         if self._asked:
             self._stale_pending = True
         self._asked = False
-        self._start_gradient(OptimiserState.GRADIENT)
+        self._start_gradient(DFPState.GRADIENT)
 
     # ------------------------------------------------------------ gradient
 
-    def _start_gradient(self, state: OptimiserState) -> None:
+    def _start_gradient(self, state: DFPState) -> None:
         """Plan the base measurement (if its energy is unknown) and the FD
         probes around ``self._z``; the probes stay inside the box (one-sided
         or shortened next to a bound)."""
@@ -915,7 +916,7 @@ class DFPOptimiser:
             dn = min(h, self._z[i] - self._lo[i])
             # A recheck always uses central differences: a forward gradient's
             # h/2 W'' bias would restart a converged optimiser for nothing.
-            central = self._cfg.fd_scheme == "central" or state is OptimiserState.RECHECK
+            central = self._cfg.fd_scheme == "central" or state is DFPState.RECHECK
             if central and up >= 0.1 * h and dn >= 0.1 * h:
                 probes += [_Probe(i, up), _Probe(i, -dn)]
             elif up >= dn and up > 0:
@@ -1025,7 +1026,7 @@ class DFPOptimiser:
             return True
         n_act = max(self._active().size, 1)
         sigma = self.noise_estimate()
-        central = cfg.fd_scheme == "central" or self._state is OptimiserState.RECHECK
+        central = cfg.fd_scheme == "central" or self._state is DFPState.RECHECK
         per = math.sqrt(n_act / 2.0) if central else math.sqrt(2.0 * n_act)
         return sigma > 0 and gn < cfg.noise_sigmas * sigma * per / cfg.fd_step
 
@@ -1038,7 +1039,7 @@ class DFPOptimiser:
             self._confirm_old = None
         self._g = g
         act = self._active()
-        if self._state is OptimiserState.RECHECK:
+        if self._state is DFPState.RECHECK:
             if self._small_gradient(g, self._cfg.recheck_factor) or act.size == 0:
                 self._enter_hold(keep_ref=True)
                 return
@@ -1118,7 +1119,7 @@ class DFPOptimiser:
                                lam_max=max(lam_max, 0.0),
                                lam_min=self._cfg.min_line_step / dn,
                                max_evals=self._cfg.max_line_evals, expand=self._cfg.expand)
-        self._state = OptimiserState.LINE_SEARCH
+        self._state = DFPState.LINE_SEARCH
         if self._ls.done:
             self._finish_line_search()
         else:
@@ -1188,7 +1189,7 @@ class DFPOptimiser:
             if moved < self._cfg.step_tol:
                 self._enter_hold()
                 return
-        self._start_gradient(OptimiserState.GRADIENT)
+        self._start_gradient(DFPState.GRADIENT)
 
     def _upgrade_to_central(self) -> bool:
         """Forward differences carry a bias h/2 W'' that can point the
@@ -1217,7 +1218,7 @@ class DFPOptimiser:
         self._C = None
         self._prev = None
         self._j = 1
-        self._state = OptimiserState.GRADIENT
+        self._state = DFPState.GRADIENT
         self._next_probe()
         return True
 
@@ -1232,7 +1233,7 @@ class DFPOptimiser:
         self._f = None
         self._C = None
         self._j = 1
-        self._start_gradient(OptimiserState.GRADIENT)
+        self._start_gradient(DFPState.GRADIENT)
         self._confirm_old = (g_old, f_old)
         self._confirmed_here = True
         return True
@@ -1258,7 +1259,7 @@ class DFPOptimiser:
         if not keep_ref:
             self.n_converged += 1
             self._hold_ref = self._best_f
-        self._state = OptimiserState.CONVERGED
+        self._state = DFPState.CONVERGED
         self._hold_count = 0
         self._hold_window.clear()
         self._z = self._best_z.copy()
@@ -1290,6 +1291,6 @@ class DFPOptimiser:
             self._z = self._best_z.copy()
             self._f = self._best_f
             self._hold_ref = self._best_f if drift else self._hold_ref
-            self._start_gradient(OptimiserState.RECHECK)
+            self._start_gradient(DFPState.RECHECK)
             return
         self._req = _Request(self._best_z.copy(), _Kind.HOLD)
