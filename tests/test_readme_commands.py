@@ -121,19 +121,22 @@ class Family:
     name: str
     pattern: str
     kind: str                   #: "server", "terminal", "logger", "one_shot" or "not_run"
-    ready: str = ""             #: terminal: text on the screen that shows it works
+    ready: str = ""             #: terminal: regular expression on the screen that shows it works
     stop: str = ""              #: terminal: "SIGINT" or the key that ends it
     why: str = ""               #: not_run: the reason
 
+
+#: the bench's status line once an ECU_Status arrived (the table frame shows before any data)
+_ECU_SHOWN = r"ECU (init|running|degraded|safe_state)\s+mode "
 
 FAMILIES: tuple[Family, ...] = (
     Family("the test suite", r"^scripts/test\b", "not_run",
            why="runs this suite, which would recurse"),
     Family("emulator serving a bus", r"\becu-emulator\b.*(--serve-remote|udp_multicast)", "server"),
-    Family("bench dashboard", r"\bbench-tool monitor\b", "terminal", ready="Optimisers", stop="SIGINT"),
-    Family("bench interactive", r"\bbench-tool interactive\b", "terminal", ready="Optimisers", stop="q"),
-    Family("cantools monitor", r"-m cantools monitor\b", "terminal", ready="ECU_Energy(", stop="q"),
-    Family("can.viewer", r"-m can\.viewer\b", "terminal", ready="0x213", stop="q"),
+    Family("bench dashboard", r"\bbench-tool monitor\b", "terminal", ready=_ECU_SHOWN, stop="SIGINT"),
+    Family("bench interactive", r"\bbench-tool interactive\b", "terminal", ready=_ECU_SHOWN, stop="q"),
+    Family("cantools monitor", r"-m cantools monitor\b", "terminal", ready=r"ECU_Energy\(", stop="q"),
+    Family("can.viewer", r"-m can\.viewer\b", "terminal", ready=r"0x213", stop="q"),
     Family("can.logger", r"-m can\.logger\b", "logger"),
     Family("anything else: runs to its end", r".", "one_shot"),
 )
@@ -226,11 +229,12 @@ class Server:
                                      env=rig.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, start_new_session=True)
         self.output: list[str] = []
+        # running: "ECU on <bus>" is logged once the bus is open and SIGTERM is handled
+        self._readline_until(lambda text: "ECU on " in text)
         if kind == "remote":
-            line = self._readline_until(lambda text: "ws://127.0.0.1:" in text)
-            match = re.search(r"(ws://127\.0\.0\.1:\d+/)", line)
-            assert match, _failure(command, "did not print the address it serves", self.text())
-            rig.url = match.group(1)
+            if not re.search(r"ws://127\.0\.0\.1:\d+/", self.text()):
+                self._readline_until(lambda text: "ws://127.0.0.1:" in text)
+            rig.url = re.findall(r"(ws://127\.0\.0\.1:\d+/)", self.text())[-1]
         self._reader = threading.Thread(target=self._drain, daemon=True)
         self._reader.start()
 
@@ -290,9 +294,9 @@ def run_terminal(rig: Rig, command: str, fam: Family) -> None:
 
     try:
         deadline = time.monotonic() + READY_TIMEOUT_S
-        while fam.ready not in text() and proc.poll() is None and time.monotonic() < deadline:
+        while not re.search(fam.ready, text()) and proc.poll() is None and time.monotonic() < deadline:
             read(0.2)
-        if fam.ready not in text():
+        if not re.search(fam.ready, text()):
             if proc.poll() is not None:        # ended by itself: say how
                 _check_output(command, proc.returncode, text())
             proc.kill()
@@ -372,7 +376,12 @@ def test_readme_has_command_blocks_and_every_command_has_a_family():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("block", BLOCKS, ids=[f"README.md:{b.line}" for b in BLOCKS])
+def _block_id(block: Block) -> str:
+    first = re.sub(r"^(\.venv/bin/)?(python3? -m )?", "", block.commands[0])
+    return f"README.md:{block.line}:" + "-".join(first.split()[:2])
+
+
+@pytest.mark.parametrize("block", BLOCKS, ids=[_block_id(b) for b in BLOCKS])
 def test_readme_command_block_runs_as_written(block, tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env.update(NUMBA_NUM_THREADS=env.get("NUMBA_NUM_THREADS", "1"), PYTHONUNBUFFERED="1")
