@@ -407,7 +407,8 @@ class BenchClient:
         deadline = self._clock() + self.response_timeout_s
         with self._cond:
             while True:
-                if self._status_gen > gen and self._status["ST_EcuState"] != "init":
+                st = self._status
+                if self._status_gen > gen and st is not None and st["ST_EcuState"] != "init":
                     return
                 remaining = deadline - self._clock()
                 if remaining <= 0:
@@ -748,7 +749,7 @@ class BenchClient:
         if by_change and self._cur_clean:
             self._cylinders_per_cycle = max(self._cylinders_per_cycle, len(self._cur_groups))
         self._seen_cycle_end = True
-        cycle = CycleReport(self._cur_cycle, tuple(self._cur_groups))
+        cycle = CycleReport(self._cur_groups[0].engine_cycle, tuple(self._cur_groups))
         self._cur_groups = []
         self._cur_cycle = None
         for q in self._subscribers:
@@ -757,6 +758,7 @@ class BenchClient:
 
     def _make_status(self) -> EcuStatus:
         st = self._status
+        assert st is not None   # callers wait for the first status
         flags = {k[len(_FLAG_PREFIX):]: v == "active" for k, v in st.items()
                  if k.startswith(_FLAG_PREFIX)}
         return EcuStatus(

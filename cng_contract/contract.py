@@ -262,10 +262,14 @@ class Contract:
                  policy: Policy = BENCH_POLICY):
         self.path = find_dbc(path)
         self.policy = policy
-        self.db = cantools.database.load_file(str(self.path), strict=True)
-        self.protocol_version = int(self.db.dbc.attributes["ProtocolVersion"].value)
+        db = cantools.database.load_file(str(self.path), strict=True)
+        if not isinstance(db, cantools.database.can.Database) or db.dbc is None:
+            raise ContractError(f"{self.path}: not a DBC file")
+        self.db = db
+        attributes = db.dbc.attributes
+        self.protocol_version = int(attributes["ProtocolVersion"].value)
         #: bit rate of the bus [bit/s] (``BA_ "Baudrate"``)
-        self.bitrate = int(self.db.dbc.attributes["Baudrate"].value)
+        self.bitrate = int(attributes["Baudrate"].value)
         self.by_id: dict[int, MessageSpec] = {}
         self.by_name: dict[str, MessageSpec] = {}
         for m in self.db.messages:

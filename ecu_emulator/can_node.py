@@ -117,7 +117,6 @@ from cng_contract import (
 from .ecu_types import (
     ControlMode,
     CycleReport,
-    CylinderReport,
     OperatingPointCommand,
     PulsePatternUs,
     UnsafePatternError,
@@ -182,7 +181,7 @@ class CanNode:
         that a flood cannot stall the engine cycles.
     """
 
-    def __init__(self, ecu, bus: can.BusABC, *, dbc_path: str | os.PathLike | None = None,
+    def __init__(self, ecu: Any, bus: can.BusABC, *, dbc_path: str | os.PathLike[str] | None = None,
                  contract: DbcContract | None = None,
                  clock: Callable[[], float] | str = time.monotonic,
                  send_true_energy: bool = True, idle_tick_s: float = 0.01,
@@ -194,7 +193,7 @@ class CanNode:
         self._emulated = clock == "emulated"
         if isinstance(clock, str) and not self._emulated:
             raise ValueError(f"clock must be a callable or 'emulated', not {clock!r}")
-        self._clock_fn = None if self._emulated else clock
+        self._clock_fn: Callable[[], float] | None = None if isinstance(clock, str) else clock
         self.send_true_energy = send_true_energy
         self.idle_tick_s = idle_tick_s
         self.max_frames_per_poll = max_frames_per_poll
@@ -256,7 +255,7 @@ class CanNode:
 
     def now(self) -> float:
         """Bench-facing clock [s]."""
-        return self._t_emu if self._emulated else self._clock_fn()
+        return self._t_emu if self._clock_fn is None else self._clock_fn()
 
     @property
     def engine_running(self) -> bool:
@@ -733,10 +732,7 @@ class CanNode:
     def status_values(self) -> dict[str, float]:
         """The ECU_Status signal values as they would be sent now."""
         flags = self.flags()
-        if any(self._manual):
-            mode = StatusMode.MIXED
-        else:
-            mode = int(self._mode)
+        mode = StatusMode.MIXED if any(self._manual) else StatusMode(int(self._mode))
         values: dict[str, float] = {
             "ST_EcuState": self.ecu_state, "ST_CmdAckSeqNo": self._ack_seq,
             "ST_CmdAckResult": self._ack_result, "ST_Mode": mode,

@@ -449,7 +449,7 @@ def test_flood_of_10000_frames_per_second_for_2_seconds(rig):
     # 10 kHz for 2 s: 200 frames in each 20 ms cycle, heartbeats and commands with
     # correct E2E headers (the worst case: nothing but the rate is wrong)
     reports = 0
-    for k in range(100):
+    for _ in range(100):
         for j in range(200):
             if j % 2:
                 bench.heartbeat()
@@ -478,7 +478,7 @@ def test_flood_of_in_sequence_frames_is_counted_as_flood(rig):
     rx0 = node.stats.frames_rx
     flood0 = node.counters["flood"]
     accepted0 = node.stats.frames_accepted
-    for k in range(100):               # 3 in-sequence heartbeats per 20 ms cycle
+    for _ in range(100):               # 3 in-sequence heartbeats per 20 ms cycle
         for _ in range(3):
             node.handle_frame(bench.frame("BENCH_Heartbeat"))
         node.advance(1)
@@ -497,7 +497,7 @@ def test_flood_check_uses_the_receive_timestamps_with_a_wall_clock(contract):
             can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as bb:
         node = CanNode(SpyEcu(), nb, contract=contract, clock=lambda: now[0])
         bench = Bench(bb)
-        for k, t in enumerate((0.0, 0.1, 0.2, 0.21)):   # the last one 10 ms after the third
+        for t in (0.0, 0.1, 0.2, 0.21):   # the last one 10 ms after the third
             msg = bench.frame("BENCH_Heartbeat", {"HB_ProtocolVersion": 1})
             msg.timestamp = 5000.0 + t
             bb.send(msg)
