@@ -143,7 +143,7 @@ def test_modes_take_effect():
 def test_one_d_mode_holds_the_width():
     c = controller(ControlMode.CLOSED_LOOP_1D)
     widths, positions = set(), set()
-    for k in range(30):
+    for _ in range(30):
         p = c.next_pattern()
         widths.add(round(p.t_b_o_us, 6))
         positions.add(round(p.t_p_o_us, 6))

@@ -95,7 +95,7 @@ def test_one_pass_of_two_exact_line_minimisations_reaches_minimum():
         A = rng.normal(size=(2, 2))
         Hm = A @ A.T + 0.05 * np.eye(2)
         y0 = rng.normal(scale=20.0, size=2)
-        trace = dfp_minimise(lambda y: Hm @ y, _exact_line_min(Hm), y0, n_passes=1)
+        trace = dfp_minimise(lambda y, Hm=Hm: Hm @ y, _exact_line_min(Hm), y0, n_passes=1)
         assert trace.passes == 1
         assert len(trace.points) == 3            # y_1, y_2, y_3
         np.testing.assert_allclose(trace.y, 0.0, atol=1e-8 * (1 + np.abs(y0).max()))

@@ -352,7 +352,7 @@ def measurements(draw):
         time_s = np.array(sorted(draw(st.sets(_finite, min_size=n, max_size=n))))
         if np.any(time_s[1:] <= time_s[:-1]):  # -0.0 and 0.0 are one set element but equal times
             time_s = np.arange(n) * 1e-5
-        col = lambda elems: np.array(draw(st.lists(elems, min_size=n, max_size=n)), dtype=float)  # noqa: E731
+        col = lambda elems, n=n: np.array(draw(st.lists(elems, min_size=n, max_size=n)), dtype=float)
         events.append(MeasuredEvent(
             event=number,
             time_s=time_s,

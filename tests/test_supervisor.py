@@ -175,7 +175,7 @@ def test_log_records_every_decision_and_is_bounded():
     assert [d.seq for d in log] == sorted(d.seq for d in log)
     assert [d.t_s for d in log] == [0.0, 0.04, 0.08, 0.12, 0.16]
     json.dumps([d.as_dict() for d in log])
-    for k in range(200):
+    for _ in range(200):
         sup.update(op(u=10.0, p=9.3))
     assert len(sup.log) == 50
     assert [d.reason for d in sup.reinit_log][-3:] == ["supply_voltage", "gas_pressure",

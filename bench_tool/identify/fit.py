@@ -201,7 +201,7 @@ def jacobian(objective: Objective, names: Sequence[str], values: Mapping[str, fl
     z0 = space.z_of(names, values)
     lo, hi = space.bounds(names)
     sets, steps = [], []
-    for j, name in enumerate(names):
+    for j in range(len(names)):
         h = step if z0[j] + step <= hi[j] else -step
         z = z0.copy()
         z[j] += h

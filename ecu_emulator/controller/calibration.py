@@ -178,12 +178,12 @@ def _members(ensemble: Sequence[InjectorParameters], op: OperatingPoint,
     with its weight (ensemble members equally weighted, weights sum to 1)."""
     params, ops, weights = [], [], []
     for p in ensemble:
-        for eps, w in ripple:
+        for eps, share in ripple:
             params.append(p)
             ops.append(dataclasses.replace(op, p_gas_bar=op.p_gas_bar * (1.0 + eps)))
-            weights.append(w / len(ensemble))
-    weights = np.asarray(weights, float)
-    return params, ops, weights / weights.sum()
+            weights.append(share / len(ensemble))
+    w = np.asarray(weights, float)
+    return params, ops, w / w.sum()
 
 
 def evaluate_candidates(ensemble: list[InjectorParameters], op: OperatingPoint,

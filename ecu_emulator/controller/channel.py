@@ -59,7 +59,6 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -68,7 +67,7 @@ from ..ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReas
 from ..plant.energy import EnergyWindow
 from ..plant.parameters import InjectorParameters, default_injector
 from .acquisition import SampledEvent
-from .dfp import DFPConfig, DFPOptimiser, PatternBounds, SearchMode
+from .dfp import DFPConfig, DFPOptimiser, PatternBounds, SearchMode, Vector
 from .dfp import DFPState
 from .lookup_table import LookupTable, Stop
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
@@ -136,7 +135,7 @@ class SafeLimits:
             return PatternBounds((self.t_p_o[0], self.t_b_o[0]), (self.t_p_o[1], self.t_b_o[1]))
         return PatternBounds((self.t_p_c[0], self.t_b_c[0]), (self.t_p_c[1], self.t_b_c[1]))
 
-    def clip(self, stop: str, y: Sequence[float]) -> np.ndarray:
+    def clip(self, stop: str, y: Vector) -> np.ndarray:
         """``y = [t_p, t_b]`` [s] clipped into the box of ``stop``."""
         b = self.bounds(stop)
         return np.minimum(np.maximum(np.asarray(y, float), b.lo), b.hi)
@@ -220,7 +219,7 @@ class BaseTable:
         on = self.nominal_onset_s(op, stop) if onset_s is None else onset_s
         return np.array([rel[0] + on, rel[1]])
 
-    def learn(self, op: tuple[float, float, float], stop: str, y_s: Sequence[float],
+    def learn(self, op: tuple[float, float, float], stop: str, y_s: Vector,
               onset_s: float | None, fraction: float = 1.0) -> np.ndarray:
         """Write a converged absolute pattern ``y_s`` [s] back (as position
         after the onset): the table at ``op`` becomes the calibrated value
@@ -390,7 +389,8 @@ class CylinderController:
         self.nominal = nominal or default_injector()
         self.table = table
         self.limits = limits
-        self._op = tuple(float(v) for v in op_meas)
+        self._op: tuple[float, float, float] = (float(op_meas[0]), float(op_meas[1]),
+                                                 float(op_meas[2]))
         self.autozero = AutoZero()
         self.temperature = TemperatureObserver(self.nominal.coil, self.config.temperature,
                                                initial_C=self._op[2], bias_C=temperature_bias_C)
@@ -701,7 +701,7 @@ class CylinderController:
         lo = np.maximum(np.asarray(safe.lo) - base, st.box_lo)
         hi = np.minimum(np.asarray(safe.hi) - base, st.box_hi)
         hi = np.maximum(hi, lo)
-        return PatternBounds(tuple(float(v) for v in lo), tuple(float(v) for v in hi))
+        return PatternBounds((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
 
     # -------------------------------------------------------------- control
 
@@ -818,6 +818,6 @@ class CylinderController:
         return self._stops[stop].reason
 
 
-def _pattern_us(yo: Sequence[float], yc: Sequence[float]) -> PulsePatternUs:
+def _pattern_us(yo: Vector, yc: Vector) -> PulsePatternUs:
     return PulsePatternUs(float(yo[0]) / US, float(yo[1]) / US, float(yc[0]) / US,
                           float(yc[1]) / US)

@@ -92,9 +92,12 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Protocol, Sequence, TypeAlias
 
 import numpy as np
+
+#: a point or step in (t_p, t_b): a sequence of floats or a numpy vector
+Vector: TypeAlias = "Sequence[float] | np.ndarray"
 
 __all__ = (
     "DFPConfig", "DFPOptimiser", "DFPSnapshot", "DFPTrace", "DFPState",
@@ -163,7 +166,7 @@ class DFPTrace:
 
 def dfp_minimise(grad: Callable[[np.ndarray], np.ndarray],
                  line_min: Callable[[np.ndarray, np.ndarray], float],
-                 y0: Sequence[float], C0: np.ndarray | None = None,
+                 y0: Vector, C0: np.ndarray | None = None,
                  n_passes: int = 1, epsilon: float = 0.0) -> DFPTrace:
     """The paper's section 5.2 algorithm with a supplied line minimiser.
 
@@ -229,8 +232,10 @@ class SearchMode(Enum):
 
 
 class _Bounds(Protocol):
-    lo: Sequence[float]
-    hi: Sequence[float]
+    @property
+    def lo(self) -> Sequence[float]: ...
+    @property
+    def hi(self) -> Sequence[float]: ...
 
 
 @dataclass(frozen=True)
@@ -576,6 +581,15 @@ class _Probe:
     value: float | None = None
 
 
+def _measured(probe: _Probe) -> float:
+    assert probe.value is not None, "gradient from a probe not measured yet"
+    return probe.value
+
+
+def _pair(v: Vector) -> tuple[float, float]:
+    return float(v[0]), float(v[1])
+
+
 class DFPOptimiser:
     """Ask/tell DFP optimiser of one brake pulse ``y = [t_p, t_b]`` [s].
 
@@ -601,7 +615,7 @@ class DFPOptimiser:
     paper's k - 1), ``n_measurements`` every finite ``tell``.
     """
 
-    def __init__(self, y0: Sequence[float], bounds: _Bounds,
+    def __init__(self, y0: Vector, bounds: _Bounds,
                  config: DFPConfig | None = None,
                  mode: SearchMode = SearchMode.TWO_D) -> None:
         self._cfg = config if config is not None else DFPConfig()
@@ -619,7 +633,29 @@ class DFPOptimiser:
         self.n_stale = 0
         self._asked = False
         self._stale_pending = False
+        # the running step's state, set by reset / _restart_at / _start_gradient
+        self._state: DFPState
+        self._req: _Request
+        self._z: np.ndarray
+        self._x_k: np.ndarray
+        self._f: float | None
+        self._C: np.ndarray | None
+        self._prev: tuple[np.ndarray, np.ndarray] | None
+        self._ls: _LineSearch | None
+        self._ls_best: tuple[np.ndarray, float] | None
+        self._W_start: float
         self.reset(y0)
+
+    @property
+    def _f_base(self) -> float:
+        """The measured value at the base point ``_z`` (known once it came in)."""
+        assert self._f is not None, "base point not measured yet"
+        return self._f
+
+    @property
+    def _line_search(self) -> _LineSearch:
+        assert self._ls is not None, "no line search running"
+        return self._ls
 
     # ---------------------------------------------------------------- public
 
@@ -662,8 +698,8 @@ class DFPOptimiser:
     @property
     def bounds(self) -> PatternBounds:
         """Current box in s."""
-        return PatternBounds(tuple(float(v) for v in self._lo_s),
-                             tuple(float(v) for v in self._hi_s))
+        return PatternBounds((float(self._lo_s[0]), float(self._lo_s[1])),
+                             (float(self._hi_s[0]), float(self._hi_s[1])))
 
     def ask(self) -> np.ndarray:
         """Pattern ``[t_p, t_b]`` [s] to apply in the next engine cycle.
@@ -715,7 +751,7 @@ class DFPOptimiser:
         else:  # pragma: no cover - PRE_INIT is left by ask()
             raise RuntimeError(f"tell() in state {self._state}")
 
-    def reset(self, y0: Sequence[float], mode: SearchMode | None = None) -> None:
+    def reset(self, y0: Vector, mode: SearchMode | None = None) -> None:
         """Pre-initialisation step (section 5.2): start from ``y0`` [s]
         (clipped into the box), ``C = I`` (scaled), k = j = 1, forget the
         best point. Counters of measurements are kept; iteration/passes
@@ -785,7 +821,7 @@ class DFPOptimiser:
                 not np.array_equal(self._clip(self._z), self._z):
             self._restart_at(self._best_z, f=f, fresh_step=self._cfg.initial_step)
 
-    def translate(self, delta_s: Sequence[float], bounds: _Bounds) -> None:
+    def translate(self, delta_s: Vector, bounds: _Bounds) -> None:
         """The origin of the caller's coordinates moved by ``delta_s`` [s]
         (e.g. the table under the optimiser's offsets learnt a new base
         value): every point the optimiser knows moves by ``-delta_s``, so
@@ -812,11 +848,11 @@ class DFPOptimiser:
         g = self._g
         return DFPSnapshot(
             state=self._state, mode=self._mode,
-            next_y=tuple(float(v) for v in self._to_s(self._clip(self._req.z))),
-            y_j=tuple(float(v) for v in self._to_s(self._z)),
-            best_y=tuple(float(v) for v in self.best_y), best_W=self._best_f,
+            next_y=_pair(self._to_s(self._clip(self._req.z))),
+            y_j=_pair(self._to_s(self._z)),
+            best_y=_pair(self.best_y), best_W=self._best_f,
             last_W=self._last_f,
-            grad=tuple(float(v) for v in g), grad_norm=float(np.linalg.norm(g)),
+            grad=_pair(g), grad_norm=float(np.linalg.norm(g)),
             C=tuple(tuple(float(v) for v in row) for row in C),
             k=self._k, j=self._j, iteration=self._iteration, passes=self._passes,
             n_measurements=self.n_measurements, n_invalid=self.n_invalid,
@@ -888,12 +924,12 @@ class DFPOptimiser:
         self._C = None
         self._C_fresh = True
         self._fresh_step = fresh_step
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._prev = None
         self._k = 1
         self._j = 1
         self._x_k = z.copy()
-        self._ls: _LineSearch | None = None
-        self._ls_best: tuple[np.ndarray, float] | None = None
+        self._ls = None
+        self._ls_best = None
         self._base_is_new = False
         self._confirmed_here = False
         self._after_takeback = takeback
@@ -977,18 +1013,19 @@ class DFPOptimiser:
 
     def _gradient_from_probes(self) -> np.ndarray:
         g = np.zeros(2)
-        f0 = float(self._f)
+        f0 = self._f_base
         by_coord: dict[int, list[_Probe]] = {}
         for pr in self._probes:
             by_coord.setdefault(pr.coord, []).append(pr)
         for i, prs in by_coord.items():
+            values = [_measured(pr) for pr in prs]
             if len(prs) == 2:
-                (hp, fp), (hm, fm) = (prs[0].offset, prs[0].value), (-prs[1].offset, prs[1].value)
+                (hp, fp), (hm, fm) = (prs[0].offset, values[0]), (-prs[1].offset, values[1])
                 # Three-point formula for unequal steps (exact on quadratics);
                 # equals (f+ - f-) / 2h for equal steps.
                 g[i] = (hm * hm * (fp - f0) + hp * hp * (f0 - fm)) / (hp * hm * (hp + hm))
             else:
-                g[i] = (prs[0].value - f0) / prs[0].offset
+                g[i] = (values[0] - f0) / prs[0].offset
         return g
 
     def _projected(self, g: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -1035,7 +1072,7 @@ class DFPOptimiser:
         if self._confirm_old is not None:
             g_old, f_old = self._confirm_old
             g = 0.5 * (g + g_old)
-            self._f = 0.5 * (float(self._f) + f_old)
+            self._f = 0.5 * (self._f_base + f_old)
             self._confirm_old = None
         self._g = g
         act = self._active()
@@ -1094,6 +1131,7 @@ class DFPOptimiser:
         g = self._g
         gp = self._projected(g, self._z)
         d = np.zeros(2)
+        assert self._C is not None, "a line search starts from a metric"
         d[act] = dfp_direction(self._C, g[act])
         d = self._project_direction(d)
         if not float(gp @ d) < 0.0:
@@ -1115,7 +1153,7 @@ class DFPOptimiser:
             elif d[i] < 0:
                 lam_max = min(lam_max, (self._lo[i] - self._z[i]) / d[i])
         self._d = d
-        self._ls = _LineSearch(f0=float(self._f), slope0=float(g @ d), lam_trial=1.0,
+        self._ls = _LineSearch(f0=self._f_base, slope0=float(g @ d), lam_trial=1.0,
                                lam_max=max(lam_max, 0.0),
                                lam_min=self._cfg.min_line_step / dn,
                                max_evals=self._cfg.max_line_evals, expand=self._cfg.expand)
@@ -1135,19 +1173,20 @@ class DFPOptimiser:
         return d
 
     def _request_trial(self) -> None:
-        z = self._clip(self._z + self._ls.lam_next * self._d)
+        z = self._clip(self._z + self._line_search.lam_next * self._d)
         self._req = _Request(z, _Kind.TRIAL)
 
     def _tell_line_search(self, req: _Request, W: float) -> None:
         self._record_best(req.z, W)
-        self._ls.record(self._ls.lam_next, W)
-        if self._ls.done:
+        ls = self._line_search
+        ls.record(ls.lam_next, W)
+        if ls.done:
             self._finish_line_search()
         else:
             self._request_trial()
 
     def _finish_line_search(self) -> None:
-        ls = self._ls
+        ls = self._line_search
         if ls.lam_star <= 0.0:
             if not self._C_fresh:
                 # The quasi-Newton direction failed: restart the metric here
@@ -1229,7 +1268,7 @@ class DFPOptimiser:
         if (not self._cfg.confirm_failure or self._cfg.fd_scheme != "central"
                 or self._confirmed_here):
             return False
-        g_old, f_old = self._g.copy(), float(self._f)
+        g_old, f_old = self._g.copy(), self._f_base
         self._f = None
         self._C = None
         self._j = 1

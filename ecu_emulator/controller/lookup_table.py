@@ -55,7 +55,7 @@ class Stop(str, Enum):
     CLOSING = "closing"
 
     @property
-    def index(self) -> int:
+    def index(self) -> int:  # type: ignore[override]  # shadows str.index on purpose: 0/1 per stop
         return 0 if self is Stop.OPENING else 1
 
 
@@ -84,11 +84,13 @@ class LUTGrid:
 
     @property
     def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return tuple(np.asarray(getattr(self, n), float) for n in _AXES)
+        u, p, t = (np.asarray(getattr(self, n), float) for n in _AXES)
+        return u, p, t
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return tuple(len(getattr(self, n)) for n in _AXES)
+        u, p, t = (len(getattr(self, n)) for n in _AXES)
+        return u, p, t
 
     def as_dict(self) -> dict:
         return {n: list(getattr(self, n)) for n in _AXES}
@@ -229,7 +231,7 @@ class LookupTable:
         """The calibrated values before any learning (read-only)."""
         return self._original
 
-    def _weights(self, pts: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    def _weights(self, pts: np.ndarray) -> tuple[list[tuple[np.ndarray, ...]], np.ndarray]:
         """Corner indices (8 tuples of index arrays) and trilinear weights
         (N, 8) for points (N, 3), clamped to the grid."""
         idx_lo, idx_hi, frac = [], [], []
@@ -263,7 +265,7 @@ class LookupTable:
         Plain floats: the controller looks up single points every cycle, where
         numpy's per-call overhead on tiny arrays would cost more than the sums.
         """
-        per_axis = []
+        per_axis: list[tuple[tuple[int, float], ...]] = []
         for x, ax in zip((u, p, T), self._grid.axes):
             n = ax.size
             if n == 1:

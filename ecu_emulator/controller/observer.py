@@ -104,8 +104,8 @@ class MagneticModel:
         # Up to 2.5 T in the narrowest section: far beyond any working flux.
         self._phi_max = 2.5 * min(a for _, _, a in iron)
         self._phi_grid = np.linspace(0.0, self._phi_max, self.TABLE_POINTS)
-        self._theta_grid = sum(length * curve.h_of_b(self._phi_grid / area)
-                               for curve, length, area in iron)
+        self._theta_grid: np.ndarray = np.sum([length * curve.h_of_b(self._phi_grid / area)
+                                               for curve, length, area in iron], axis=0)
         # Beyond the table every material is saturated: dB/dH = mu_0.
         self._slope_end = sum(length / (MU_0 * area) for _, length, area in iron)
 
@@ -444,8 +444,8 @@ def _increments(t: np.ndarray, y: np.ndarray, edges: tuple[float, ...]) -> np.nd
             inc[k] = dt[k] / 24.0 * (-y[k - 1] + 13 * y[k] + 13 * y[k + 1] - y[k + 2])
         if m >= 3:
             inc[a] = dt[a] / 12.0 * (5 * y[a] + 8 * y[a + 1] - y[a + 2])
-            k = b - 2
-            inc[k] = dt[k] / 12.0 * (-y[k - 1] + 8 * y[k] + 5 * y[k + 1])
+            e = b - 2
+            inc[e] = dt[e] / 12.0 * (-y[e - 1] + 8 * y[e] + 5 * y[e + 1])
     for j, e_idx in cuts:
         te = edges[e_idx]
         left, right = te - t[j], t[j + 1] - te
@@ -572,6 +572,7 @@ class PositionObserver:
             # Two error terms through the two anchors: a scale error of the
             # flux (gain of the voltage channel) and a charge-proportional
             # one (resistance error). Offsets are gone with the auto-zero.
+            assert steady is not None      # the third anchor is the steady state
             ss = (t >= steady.t_start_s) & (t <= steady.t_end_s)
             m = np.array([[float(np.mean(phi_raw[ss])), float(np.mean(q[ss]))],
                           [float(np.mean(phi_raw[end])), float(np.mean(q[end]))]])

@@ -313,7 +313,8 @@ class FuzzySupervisor:
             S[v], M[v], L[v] = t.small(x), t.medium(x), t.large(x)
             sev[v] = x / t.x3
         # Rule base (min/max inference), remembering which rule won REINIT.
-        reinit, reinit_vars = 0.0, ()
+        reinit = 0.0
+        reinit_vars: tuple[Variable, ...] = ()
         for v in deltas:
             if L[v] > reinit:
                 reinit, reinit_vars = L[v], (v,)
@@ -367,7 +368,7 @@ class FuzzySupervisor:
             ch = self._ch(c)
             x = ch.filtered if ch.filtered is not None else ch.reference
             ref = ch.reference if ch.reference is not None else x
-            if x is None:
+            if x is None or ref is None:
                 d = Decision(self._next_seq(), c, True, reason, 1.0, "none", 0.0, 0.0, 0.0,
                              None, (0.0, 0.0, 1.0), ch.cycles, t_s)
                 self._log.append(d)
@@ -403,15 +404,14 @@ class FuzzySupervisor:
             ch.filtered = x
             return x
 
-        def mix(new: float | None, old: float | None) -> float | None:
-            if new is None:
-                return None
+        def mix(new: float, old: float | None) -> float:
             return new if old is None else a * new + (1.0 - a) * old
 
+        n = x.engine_speed_rpm
         ch.filtered = SupervisorInput(mix(x.u_supply_V, f.u_supply_V),
                                       mix(x.p_gas_bar, f.p_gas_bar),
                                       mix(x.coil_temp_K, f.coil_temp_K),
-                                      mix(x.engine_speed_rpm, f.engine_speed_rpm))
+                                      None if n is None else mix(n, f.engine_speed_rpm))
         return ch.filtered
 
     @staticmethod
@@ -427,7 +427,7 @@ class FuzzySupervisor:
                      degree=float(degree), dominant=dominant,
                      du_V=x.u_supply_V - ref.u_supply_V, dp_bar=x.p_gas_bar - ref.p_gas_bar,
                      dT_K=x.coil_temp_K - ref.coil_temp_K, dn_rpm=dn,
-                     strengths=tuple(float(s) for s in strengths),
+                     strengths=(float(strengths[0]), float(strengths[1]), float(strengths[2])),
                      cycles_since_reinit=self._channels[channel].cycles, t_s=t_s)
         self._log.append(d)
         if reinit:

@@ -17,6 +17,7 @@ the impact, release from a stop is located on the net force.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numba import njit, prange
@@ -28,7 +29,7 @@ MU_0 = 4e-7 * math.pi
 # incref/decref of their array arguments cost more than their arithmetic
 # (measured: 2.6x more events per second). ``_nrt`` is a numba compiler flag
 # without a public alias; the numba range is pinned in pyproject.toml.
-NO_REFCOUNT = {"_nrt": False}
+NO_REFCOUNT: dict[str, Any] = {"_nrt": False}
 
 # --- slots of the parameter vector P -------------------------------------
 P_N_TURNS = 0

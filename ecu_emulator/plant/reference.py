@@ -53,11 +53,11 @@ def simulate_event_reference(params: InjectorParameters, op: OperatingPoint | No
 
     def hit_seat(_t, y):
         return y[1]
-    hit_seat.terminal, hit_seat.direction = True, -1
+    hit_seat.terminal, hit_seat.direction = True, -1  # type: ignore[attr-defined]  # read by solve_ivp
 
     def hit_pole(_t, y):
         return y[1] - stroke
-    hit_pole.terminal, hit_pole.direction = True, 1
+    hit_pole.terminal, hit_pole.direction = True, 1  # type: ignore[attr-defined]  # read by solve_ivp
 
     def release(drive, mode):
         def g(_t, y):
@@ -67,7 +67,7 @@ def simulate_event_reference(params: InjectorParameters, op: OperatingPoint | No
         return g
 
     y = np.array([0.0, 0.0, 0.0])
-    mode = k.AT_SEAT
+    mode: int = k.AT_SEAT
     bounds = list(edge_t) + [t_end]
     for seg in range(len(edge_t)):
         drive = int(edge_s[seg])
@@ -116,7 +116,7 @@ def simulate_event_reference(params: InjectorParameters, op: OperatingPoint | No
                 else:
                     mode = k.FREE
     imp = np.zeros((max(len(impacts), 1), 4))
-    for j, row in enumerate(impacts):
-        imp[j] = row
+    for n_imp, row in enumerate(impacts):
+        imp[n_imp] = row
     return _to_trace(out, imp, len(impacts), n, 1.0 / sample_rate_hz, params, op, pattern,
                      effects, P[k.P_R_COIL])
