@@ -265,6 +265,7 @@ def _remote_server(host: str, port: int, bus_config: dict, token: str | None = N
                 return
             self.send_trace_webpage()
 
+
     class Server(RemoteServer):
         allow_reuse_address = True
 

@@ -69,7 +69,7 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
     ecu_module.simulate_batch = timer
     try:
         total_ms, plant_ms, cpu_ms = [], [], []
-        for r in range(repeats):
+        for _ in range(repeats):
             ecu = Ecu(seed=seed)
             for _ in range(warmup):
                 ecu.step()

@@ -48,10 +48,10 @@ CYL_FLOAT_FIELDS = ("t_p_o_us", "t_b_o_us", "t_p_c_us", "t_b_c_us", "w_open", "w
                     "impact_velocity_open_m_s", "impact_velocity_close_m_s",
                     "rebound_open_m", "rebound_close_m", "coil_temp_true_C")
 #: Discrete fields of a CylinderReport (enums as their DBC values).
-CYL_INT_FIELDS = ("cylinder", "iteration_open", "iteration_close", "state_open", "state_close",
+CYL_INT_FIELDS = ("cylinder", "iter_open", "iter_close", "state_open", "state_close",
                   "reinit_reason_open", "reinit_reason_close")
 #: Float fields of the status (and the cycle's time stamp).
-STATUS_FLOAT_FIELDS = ("t_s", "u_supply_meas_V", "p_gas_meas_bar", "engine_speed_rpm",
+STATUS_FLOAT_FIELDS = ("t_s", "u_supply_meas_V", "p_gas_meas_bar", "n_engine_rpm",
                        "t_inj_us")
 STATUS_INT_FIELDS = ("cycle", "mode", "safe_state")
 
@@ -86,8 +86,8 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("default_seed3", 3, 60),
     Scenario("supply_step", 5, 90, actions={30: _op(u_supply_V=10.0)}),
     Scenario("operating_points", 1, 110, actions={
-        25: _op(coil_temp_C=70.0), 50: _op(p_gas_bar=9.0, u_supply_V=13.0),
-        75: _op(engine_speed_rpm=5000.0, t_inj_us=3500.0), 95: _op(u_supply_V=15.5)}),
+        25: _op(T_coil_degC=70.0), 50: _op(p_gas_bar=9.0, u_supply_V=13.0),
+        75: _op(n_engine_rpm=5000.0, t_inj_us=3500.0), 95: _op(u_supply_V=15.5)}),
     Scenario("modes", 7, 90, actions={
         20: lambda e: e.set_mode(ControlMode.CLOSED_LOOP_1D),
         40: lambda e: e.set_mode(ControlMode.TABLE_ONLY),
@@ -105,7 +105,7 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("power_thermal_ideal", 4, 70,
              config=lambda: EcuConfig(thermal=ThermalModel(mode="power"), noise=False,
                                       gas_ripple_rel=0.0),
-             actions={35: _seq(_op(coil_temp_C=40.0), _op(u_supply_V=12.0))}),
+             actions={35: _seq(_op(T_coil_degC=40.0), _op(u_supply_V=12.0))}),
 )
 
 
@@ -132,7 +132,7 @@ def reports_to_arrays(reports: list[CycleReport]) -> dict[str, np.ndarray]:
         cyl_f.append(rows_f)
         cyl_i.append(rows_i)
         s = r.status
-        st_f.append([r.t_s, s.u_supply_meas_V, s.p_gas_meas_bar, s.engine_speed_rpm, s.t_inj_us])
+        st_f.append([r.t_s, s.u_supply_meas_V, s.p_gas_meas_bar, s.n_engine_rpm, s.t_inj_us])
         st_i.append([r.cycle, int(s.mode), int(s.safe_state)])
         manual.append(list(s.manual_override))
         decisions.append(list(r.decisions))

@@ -98,7 +98,7 @@ def test_energy_kernel_matches_the_numpy_formula():
     t = np.arange(801) * 1e-5
     stroke, t_off = 3e-4, 4.5e-3
     base = stroke * np.clip(np.sin(np.pi * t / 7e-3) * 1.6, 0.0, 1.0)
-    for k in range(40):
+    for _ in range(40):
         lift = base + rng.normal(0.0, 10.0 ** rng.uniform(-7, -4), size=t.size)
         w = EnergyWindow(t_window_s=rng.uniform(0.3e-3, 2e-3))
         for stop in ("pole", "seat"):

@@ -111,7 +111,8 @@ def test_python_can_remote_client_gets_in_with_the_token_in_the_path(guarded):
         while msg is None and time.monotonic() < deadline:
             msg = bus.recv(timeout=1.0)
     assert msg is not None and msg.arbitration_id >= 0x100
-    with pytest.raises(Exception):   # without the token the upgrade is refused
+    # without the token the upgrade is refused: python-can-remote 0.3 asserts the 101 status
+    with pytest.raises(AssertionError, match="Unexpected response status"):
         can.Bus(interface="remote", channel=guarded.url)
 
 

@@ -10,14 +10,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ecu_emulator.controller.channel import CylinderController, SafeLimits
-from ecu_emulator.controller.dfp import DFPSnapshot, OptimiserState, PatternBounds, SearchMode
+from ecu_emulator.controller.dfp import DFPSnapshot, DFPState, PatternBounds, SearchMode
 from ecu_emulator.controller.strategies import (STRATEGIES, LevelMonitor, make_strategy,
                                                 strategy_config)
 from ecu_emulator.ecu import Ecu, EcuConfig
 from ecu_emulator.ecu_types import ReinitReason
 
-from test_channel import LIMITS, OP, small_table
+from test_channel import LIMITS
 
 NAMES = sorted(STRATEGIES)
 BOX = PatternBounds((-40e-6, -120e-6), (40e-6, 120e-6))
@@ -41,7 +40,7 @@ def test_registry_names_and_unknown_name():
 def test_same_constructor_arguments_and_snapshot(name):
     s = make_strategy(name, (1e-5, 2e-5), BOX, noise=3e-6, **SCALE)
     assert s.config.noise_sigma == 3e-6 and s.config.scale_s == (5e-6, 15e-6)
-    assert s.state is OptimiserState.PRE_INIT
+    assert s.state is DFPState.PRE_INIT
     y = s.ask()
     # the start itself, or (SPSA) one perturbation of initial_step around it
     assert np.all(np.abs(y - (1e-5, 2e-5)) <= np.array([5e-6, 15e-6]) * (1 + 1e-9))
@@ -49,7 +48,7 @@ def test_same_constructor_arguments_and_snapshot(name):
     s.tell(2e-5)
     snap = s.snapshot()
     assert isinstance(snap, DFPSnapshot) and snap.n_measurements == 1
-    assert snap.best_W == 2e-5 and snap.as_dict()["state"] in {e.value for e in OptimiserState}
+    assert snap.best_W == 2e-5 and snap.as_dict()["state"] in {e.value for e in DFPState}
     with pytest.raises(RuntimeError):
         s.tell(1e-5)                           # tell without ask
 
@@ -86,14 +85,14 @@ def test_peer_hold_restarts_on_a_level_change_and_translate_keeps_patterns(name)
     s = make_strategy(name, (0.0, 0.0), BOX, **SCALE)
     for _ in range(60):
         s.tell(bowl(s.ask(), opt, rng))
-    assert s.state is OptimiserState.CONVERGED
+    assert s.state is DFPState.CONVERGED
     held = s.ask()
     s.translate((5e-6, 0.0), PatternBounds((-45e-6, -120e-6), (35e-6, 120e-6)))
     assert np.allclose(s.ask(), held - np.array([5e-6, 0.0]))
     reinit = s.n_reinit
     for _ in range(3):                          # the plant moved: 3x the level
         s.tell(3.0 * bowl(s.ask(), opt, rng))
-    assert s.n_reinit == reinit + 1 and s.state is OptimiserState.RECHECK
+    assert s.n_reinit == reinit + 1 and s.state is DFPState.RECHECK
 
 
 def test_level_monitor_ignores_one_spike_and_sees_a_step():

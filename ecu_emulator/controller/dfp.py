@@ -94,14 +94,16 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Protocol, Sequence, TypeAlias
 
 import numpy as np
 
 from .monitor import LevelMonitor, MonitorConfig
+#: a point or step in (t_p, t_b): a sequence of floats or a numpy vector
+Vector: TypeAlias = "Sequence[float] | np.ndarray"
 
 __all__ = (
-    "DFPConfig", "DFPOptimiser", "DFPSnapshot", "DFPTrace", "OptimiserState",
+    "DFPConfig", "DFPOptimiser", "DFPSnapshot", "DFPTrace", "DFPState",
     "PatternBounds", "SearchMode", "dfp_direction", "dfp_minimise", "dfp_update",
 )
 
@@ -167,7 +169,7 @@ class DFPTrace:
 
 def dfp_minimise(grad: Callable[[np.ndarray], np.ndarray],
                  line_min: Callable[[np.ndarray, np.ndarray], float],
-                 y0: Sequence[float], C0: np.ndarray | None = None,
+                 y0: Vector, C0: np.ndarray | None = None,
                  n_passes: int = 1, epsilon: float = 0.0) -> DFPTrace:
     """The paper's section 5.2 algorithm with a supplied line minimiser.
 
@@ -207,8 +209,9 @@ def dfp_minimise(grad: Callable[[np.ndarray], np.ndarray],
 # Configuration, bounds, enums
 # --------------------------------------------------------------------------
 
-class OptimiserState(Enum):
-    """What the optimiser is doing in the cycle it asks for.
+class DFPState(Enum):
+    """What the optimiser is doing in the cycle it asks for (its own phases;
+    the state the ECU reports is :class:`cng_contract.enums.OptimiserState`).
 
     Reported on the bus (DBC value table OptState) as: PRE_INIT ->
     pre_init, GRADIENT -> gradient, LINE_SEARCH -> line_search, CONVERGED ->
@@ -232,8 +235,10 @@ class SearchMode(Enum):
 
 
 class _Bounds(Protocol):
-    lo: Sequence[float]
-    hi: Sequence[float]
+    @property
+    def lo(self) -> Sequence[float]: ...
+    @property
+    def hi(self) -> Sequence[float]: ...
 
 
 def _median(values) -> float:
@@ -438,7 +443,7 @@ class DFPSnapshot:
     base point of the optimisation step (section 5.2), ``iteration`` the
     completed line minimisations and ``passes`` the completed passes."""
 
-    state: OptimiserState
+    state: DFPState
     mode: SearchMode
     next_y: tuple[float, float]
     y_j: tuple[float, float]
@@ -621,6 +626,15 @@ class _Probe:
     value: float | None = None
 
 
+def _measured(probe: _Probe) -> float:
+    assert probe.value is not None, "gradient from a probe not measured yet"
+    return probe.value
+
+
+def _pair(v: Vector) -> tuple[float, float]:
+    return float(v[0]), float(v[1])
+
+
 class DFPOptimiser:
     """Ask/tell DFP optimiser of one brake pulse ``y = [t_p, t_b]`` [s].
 
@@ -646,7 +660,7 @@ class DFPOptimiser:
     paper's k - 1), ``n_measurements`` every finite ``tell``.
     """
 
-    def __init__(self, y0: Sequence[float], bounds: _Bounds,
+    def __init__(self, y0: Vector, bounds: _Bounds,
                  config: DFPConfig | None = None,
                  mode: SearchMode = SearchMode.TWO_D) -> None:
         self._cfg = config if config is not None else DFPConfig()
@@ -665,7 +679,29 @@ class DFPOptimiser:
         self._asked = False
         self._stale_pending = False
         self._monitor = LevelMonitor(self._cfg.monitor)
+        # the running step's state, set by reset / _restart_at / _start_gradient
+        self._state: DFPState
+        self._req: _Request
+        self._z: np.ndarray
+        self._x_k: np.ndarray
+        self._f: float | None
+        self._C: np.ndarray | None
+        self._prev: tuple[np.ndarray, np.ndarray] | None
+        self._ls: _LineSearch | None
+        self._ls_best: tuple[np.ndarray, float] | None
+        self._W_start: float
         self.reset(y0)
+
+    @property
+    def _f_base(self) -> float:
+        """The measured value at the base point ``_z`` (known once it came in)."""
+        assert self._f is not None, "base point not measured yet"
+        return self._f
+
+    @property
+    def _line_search(self) -> _LineSearch:
+        assert self._ls is not None, "no line search running"
+        return self._ls
 
     # ---------------------------------------------------------------- public
 
@@ -675,8 +711,8 @@ class DFPOptimiser:
         return self._cfg
 
     @property
-    def state(self) -> OptimiserState:
-        """Current :class:`OptimiserState`."""
+    def state(self) -> DFPState:
+        """Current :class:`DFPState`."""
         return self._state
 
     @property
@@ -708,8 +744,8 @@ class DFPOptimiser:
     @property
     def bounds(self) -> PatternBounds:
         """Current box in s."""
-        return PatternBounds(tuple(float(v) for v in self._lo_s),
-                             tuple(float(v) for v in self._hi_s))
+        return PatternBounds((float(self._lo_s[0]), float(self._lo_s[1])),
+                             (float(self._hi_s[0]), float(self._hi_s[1])))
 
     def ask(self) -> np.ndarray:
         """Pattern ``[t_p, t_b]`` [s] to apply in the next engine cycle.
@@ -719,8 +755,8 @@ class DFPOptimiser:
         start point given outside the box, and ``n_clipped`` counts asks
         where it changed the point).
         """
-        if self._state is OptimiserState.PRE_INIT:
-            self._state = OptimiserState.GRADIENT
+        if self._state is DFPState.PRE_INIT:
+            self._state = DFPState.GRADIENT
         z = self._req.z
         zc = np.minimum(np.maximum(z, self._lo), self._hi)
         if not self._asked and not np.array_equal(zc, z):
@@ -752,16 +788,16 @@ class DFPOptimiser:
         if not math.isfinite(self._W_start):
             self._W_start = W
         req = self._req
-        if self._state in (OptimiserState.GRADIENT, OptimiserState.RECHECK):
+        if self._state in (DFPState.GRADIENT, DFPState.RECHECK):
             self._tell_gradient(req, W)
-        elif self._state is OptimiserState.LINE_SEARCH:
+        elif self._state is DFPState.LINE_SEARCH:
             self._tell_line_search(req, W)
-        elif self._state is OptimiserState.CONVERGED:
+        elif self._state is DFPState.CONVERGED:
             self._tell_hold(req, W)
         else:  # pragma: no cover - PRE_INIT is left by ask()
             raise RuntimeError(f"tell() in state {self._state}")
 
-    def reset(self, y0: Sequence[float], mode: SearchMode | None = None) -> None:
+    def reset(self, y0: Vector, mode: SearchMode | None = None) -> None:
         """Pre-initialisation step (section 5.2): start from ``y0`` [s]
         (clipped into the box), ``C = I`` (scaled), k = j = 1, forget the
         best point. Counters of measurements are kept; iteration/passes
@@ -792,7 +828,7 @@ class DFPOptimiser:
         self._recheck_ref: float | None = None   # best_W when the running recheck began
         self._g = np.zeros(2)
         self._restart_at(self._best_z, f=None, fresh_step=self._cfg.initial_step)
-        self._state = OptimiserState.PRE_INIT
+        self._state = DFPState.PRE_INIT
         # The start point itself counts as clipped if it was outside the box.
         if not np.array_equal(self._best_z, z0):
             self.n_clipped += 1
@@ -829,13 +865,13 @@ class DFPOptimiser:
             # A coordinate froze or thawed: C has the wrong size, restart.
             self._restart_at(self._best_z, f=f, fresh_step=self._cfg.initial_step)
             return
-        if self._state is OptimiserState.CONVERGED:
+        if self._state is DFPState.CONVERGED:
             return
         if not np.array_equal(self._clip(self._req.z), self._req.z) or \
                 not np.array_equal(self._clip(self._z), self._z):
             self._restart_at(self._best_z, f=f, fresh_step=self._cfg.initial_step)
 
-    def translate(self, delta_s: Sequence[float], bounds: _Bounds) -> None:
+    def translate(self, delta_s: Vector, bounds: _Bounds) -> None:
         """The origin of the caller's coordinates moved by ``delta_s`` [s]
         (e.g. the table under the optimiser's offsets learnt a new base
         value): every point the optimiser knows moves by ``-delta_s``, so
@@ -862,11 +898,11 @@ class DFPOptimiser:
         g = self._g
         return DFPSnapshot(
             state=self._state, mode=self._mode,
-            next_y=tuple(float(v) for v in self._to_s(self._clip(self._req.z))),
-            y_j=tuple(float(v) for v in self._to_s(self._z)),
-            best_y=tuple(float(v) for v in self.best_y), best_W=self._best_f,
+            next_y=_pair(self._to_s(self._clip(self._req.z))),
+            y_j=_pair(self._to_s(self._z)),
+            best_y=_pair(self.best_y), best_W=self._best_f,
             last_W=self._last_f,
-            grad=tuple(float(v) for v in g), grad_norm=float(np.linalg.norm(g)),
+            grad=_pair(g), grad_norm=float(np.linalg.norm(g)),
             C=tuple(tuple(float(v) for v in row) for row in C),
             k=self._k, j=self._j, iteration=self._iteration, passes=self._passes,
             n_measurements=self.n_measurements, n_invalid=self.n_invalid,
@@ -939,23 +975,23 @@ class DFPOptimiser:
         self._C = None
         self._C_fresh = True
         self._fresh_step = fresh_step
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._prev = None
         self._k = 1
         self._j = 1
         self._x_k = z.copy()
-        self._ls: _LineSearch | None = None
-        self._ls_best: tuple[np.ndarray, float] | None = None
+        self._ls = None
+        self._ls_best = None
         self._base_is_new = False
         self._confirmed_here = False
         self._after_takeback = takeback
         if self._asked:
             self._stale_pending = True
         self._asked = False
-        self._start_gradient(OptimiserState.GRADIENT)
+        self._start_gradient(DFPState.GRADIENT)
 
     # ------------------------------------------------------------ gradient
 
-    def _start_gradient(self, state: OptimiserState) -> None:
+    def _start_gradient(self, state: DFPState) -> None:
         """Plan the base measurement (if its energy is unknown) and the FD
         probes around ``self._z``; the probes stay inside the box (one-sided
         or shortened next to a bound)."""
@@ -967,7 +1003,7 @@ class DFPOptimiser:
             dn = min(h, self._z[i] - self._lo[i])
             # A recheck always uses central differences: a forward gradient's
             # h/2 W'' bias would restart a converged optimiser for nothing.
-            central = self._cfg.fd_scheme == "central" or state is OptimiserState.RECHECK
+            central = self._cfg.fd_scheme == "central" or state is DFPState.RECHECK
             if central and up >= 0.1 * h and dn >= 0.1 * h:
                 probes += [_Probe(i, up), _Probe(i, -dn)]
             elif up >= dn and up > 0:
@@ -1028,20 +1064,21 @@ class DFPOptimiser:
 
     def _gradient_from_probes(self) -> np.ndarray:
         g = np.zeros(2)
-        f0 = float(self._f)
+        f0 = self._f_base
         by_coord: dict[int, list[_Probe]] = {}
         for pr in self._probes:
             by_coord.setdefault(pr.coord, []).append(pr)
         for i, prs in by_coord.items():
+            values = [_measured(pr) for pr in prs]
             if len(prs) == 2:
-                (hp, fp), (hm, fm) = (prs[0].offset, prs[0].value), (-prs[1].offset, prs[1].value)
+                (hp, fp), (hm, fm) = (prs[0].offset, values[0]), (-prs[1].offset, values[1])
                 # Three-point formula for unequal steps (exact on quadratics);
                 # equals (f+ - f-) / 2h for equal steps.
                 g[i] = (hm * hm * (fp - f0) + hp * hp * (f0 - fm)) / (hp * hm * (hp + hm))
                 self._adapt_fd_step(i, 2.0 * (hm * (fp - f0) + hp * (fm - f0)) /
                                     (hp * hm * (hp + hm)))
             else:
-                g[i] = (prs[0].value - f0) / prs[0].offset
+                g[i] = (values[0] - f0) / prs[0].offset
         return g
 
     def _adapt_fd_step(self, i: int, curvature: float) -> None:
@@ -1091,7 +1128,7 @@ class DFPOptimiser:
             return True
         n_act = max(self._active().size, 1)
         sigma = self.noise_estimate()
-        central = cfg.fd_scheme == "central" or self._state is OptimiserState.RECHECK
+        central = cfg.fd_scheme == "central" or self._state is DFPState.RECHECK
         per = math.sqrt(n_act / 2.0) if central else math.sqrt(2.0 * n_act)
         return sigma > 0 and gn < cfg.noise_sigmas * sigma * per / h
 
@@ -1100,11 +1137,11 @@ class DFPOptimiser:
         if self._confirm_old is not None:
             g_old, f_old = self._confirm_old
             g = 0.5 * (g + g_old)
-            self._f = 0.5 * (float(self._f) + f_old)
+            self._f = 0.5 * (self._f_base + f_old)
             self._confirm_old = None
         self._g = g
         act = self._active()
-        if self._state is OptimiserState.RECHECK:
+        if self._state is DFPState.RECHECK:
             if self._small_gradient(g, self._cfg.recheck_factor) or act.size == 0:
                 self._enter_hold(keep_ref=True)
                 return
@@ -1159,6 +1196,7 @@ class DFPOptimiser:
         g = self._g
         gp = self._projected(g, self._z)
         d = np.zeros(2)
+        assert self._C is not None, "a line search starts from a metric"
         d[act] = dfp_direction(self._C, g[act])
         d = self._project_direction(d)
         if not float(gp @ d) < 0.0:
@@ -1180,11 +1218,11 @@ class DFPOptimiser:
             elif d[i] < 0:
                 lam_max = min(lam_max, (self._lo[i] - self._z[i]) / d[i])
         self._d = d
-        self._ls = _LineSearch(f0=float(self._f), slope0=float(g @ d), lam_trial=1.0,
+        self._ls = _LineSearch(f0=self._f_base, slope0=float(g @ d), lam_trial=1.0,
                                lam_max=max(lam_max, 0.0),
                                lam_min=self._cfg.min_line_step / dn,
                                max_evals=self._cfg.max_line_evals, expand=self._cfg.expand)
-        self._state = OptimiserState.LINE_SEARCH
+        self._state = DFPState.LINE_SEARCH
         if self._ls.done:
             self._finish_line_search()
         else:
@@ -1200,19 +1238,20 @@ class DFPOptimiser:
         return d
 
     def _request_trial(self) -> None:
-        z = self._clip(self._z + self._ls.lam_next * self._d)
+        z = self._clip(self._z + self._line_search.lam_next * self._d)
         self._req = _Request(z, _Kind.TRIAL)
 
     def _tell_line_search(self, req: _Request, W: float) -> None:
         self._record_best(req.z, W)
-        self._ls.record(self._ls.lam_next, W)
-        if self._ls.done:
+        ls = self._line_search
+        ls.record(ls.lam_next, W)
+        if ls.done:
             self._finish_line_search()
         else:
             self._request_trial()
 
     def _finish_line_search(self) -> None:
-        ls = self._ls
+        ls = self._line_search
         if ls.lam_star <= 0.0:
             if not self._C_fresh:
                 # The quasi-Newton direction failed: restart the metric here
@@ -1254,7 +1293,7 @@ class DFPOptimiser:
             if moved < self._cfg.step_tol:
                 self._enter_hold()
                 return
-        self._start_gradient(OptimiserState.GRADIENT)
+        self._start_gradient(DFPState.GRADIENT)
 
     def _upgrade_to_central(self) -> bool:
         """Forward differences carry a bias h/2 W'' that can point the
@@ -1283,7 +1322,7 @@ class DFPOptimiser:
         self._C = None
         self._prev = None
         self._j = 1
-        self._state = OptimiserState.GRADIENT
+        self._state = DFPState.GRADIENT
         self._next_probe()
         return True
 
@@ -1294,11 +1333,11 @@ class DFPOptimiser:
         if (not self._cfg.confirm_failure or self._cfg.fd_scheme != "central"
                 or self._confirmed_here):
             return False
-        g_old, f_old = self._g.copy(), float(self._f)
+        g_old, f_old = self._g.copy(), self._f_base
         self._f = None
         self._C = None
         self._j = 1
-        self._start_gradient(OptimiserState.GRADIENT)
+        self._start_gradient(DFPState.GRADIENT)
         self._confirm_old = (g_old, f_old)
         self._confirmed_here = True
         return True
@@ -1325,7 +1364,7 @@ class DFPOptimiser:
             self.n_converged += 1
             self._hold_ref = self._best_f
             self._hold_confirmed = False
-        self._state = OptimiserState.CONVERGED
+        self._state = DFPState.CONVERGED
         self._hold_count = 0
         self._hold_window.clear()
         self._monitor.reset()
@@ -1361,7 +1400,7 @@ class DFPOptimiser:
                     self._recheck_ref = self._best_f
                     self._z = self._best_z.copy()
                     self._f = self._best_f
-                    self._start_gradient(OptimiserState.RECHECK)
+                    self._start_gradient(DFPState.RECHECK)
                     return
             if not drift:
                 self._req = _Request(self._best_z.copy(), _Kind.HOLD)
@@ -1384,6 +1423,6 @@ class DFPOptimiser:
             self._z = self._best_z.copy()
             self._f = self._best_f
             self._hold_ref = self._best_f if drift else self._hold_ref
-            self._start_gradient(OptimiserState.RECHECK)
+            self._start_gradient(DFPState.RECHECK)
             return
         self._req = _Request(self._best_z.copy(), _Kind.HOLD)

@@ -59,7 +59,7 @@ class Stop(str, Enum):
     CLOSING = "closing"
 
     @property
-    def index(self) -> int:
+    def index(self) -> int:  # type: ignore[override]  # shadows str.index on purpose: 0/1 per stop
         return 0 if self is Stop.OPENING else 1
 
 
@@ -88,11 +88,13 @@ class LUTGrid:
 
     @property
     def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return tuple(np.asarray(getattr(self, n), float) for n in _AXES)
+        u, p, t = (np.asarray(getattr(self, n), float) for n in _AXES)
+        return u, p, t
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return tuple(len(getattr(self, n)) for n in _AXES)
+        u, p, t = (len(getattr(self, n)) for n in _AXES)
+        return u, p, t
 
     def as_dict(self) -> dict:
         return {n: list(getattr(self, n)) for n in _AXES}
@@ -253,7 +255,7 @@ class LookupTable:
         """The calibrated values before any learning (read-only)."""
         return self._original
 
-    def _weights(self, pts: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    def _weights(self, pts: np.ndarray) -> tuple[list[tuple[np.ndarray, ...]], np.ndarray]:
         """Corner indices (8 tuples of index arrays) and trilinear weights
         (N, 8) for points (N, 3), clamped to the grid."""
         idx_lo, idx_hi, frac = [], [], []

@@ -50,9 +50,9 @@ __all__ = ["FleetSpec", "FleetStep", "InjectorTask", "default_steps", "run_injec
            "summarize", "SET_FIELDS"]
 
 #: Scenario "set" keys -> OperatingPointCommand fields.
-SET_FIELDS = {"n_engine_rpm": "engine_speed_rpm", "t_inj_us": "t_inj_us",
+SET_FIELDS = {"n_engine_rpm": "n_engine_rpm", "t_inj_us": "t_inj_us",
               "u_supply_V": "u_supply_V", "p_gas_bar": "p_gas_bar",
-              "T_coil_degC": "coil_temp_C"}
+              "T_coil_degC": "T_coil_degC"}
 ACTIONS = ("set", "mode", "reinit", "pattern", "cycles")
 FINAL_CYCLES = 5
 

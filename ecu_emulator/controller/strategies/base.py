@@ -14,7 +14,7 @@ measurement per engine cycle, as an ASK/TELL object (the convention of
 and ``reset(y0, mode)``, ``set_mode``, ``set_bounds``, ``translate``,
 ``snapshot()`` (a :class:`~ecu_emulator.controller.dfp.DFPSnapshot`),
 ``best_y``, ``best_W``, ``state`` (an
-:class:`~ecu_emulator.controller.dfp.OptimiserState`), ``iteration``,
+:class:`~ecu_emulator.controller.dfp.DFPState`), ``iteration``,
 ``n_converged``, ``n_reinit``, ``n_measurements`` and ``noise_estimate()``.
 
 :class:`PeerStrategy` implements that convention once for the peers: each
@@ -39,7 +39,7 @@ from typing import Generator, Sequence
 
 import numpy as np
 
-from ..dfp import DFPSnapshot, OptimiserState, PatternBounds, SearchMode
+from ..dfp import DFPSnapshot, DFPState, PatternBounds, SearchMode
 from ..monitor import LevelMonitor, MonitorConfig
 
 __all__ = ["PeerConfig", "PeerStrategy", "Search"]
@@ -133,7 +133,7 @@ class PeerStrategy:
         return self._cfg
 
     @property
-    def state(self) -> OptimiserState:
+    def state(self) -> DFPState:
         return self._state
 
     @property
@@ -162,8 +162,8 @@ class PeerStrategy:
 
     def ask(self) -> np.ndarray:
         """Pattern [t_p, t_b] [s] for the next cycle, inside the bounds."""
-        if self._state is OptimiserState.PRE_INIT:
-            self._state = OptimiserState.GRADIENT
+        if self._state is DFPState.PRE_INIT:
+            self._state = DFPState.GRADIENT
         uc = self._clip(self._req)
         if not self._asked and not np.array_equal(uc, self._req):
             self.n_clipped += 1
@@ -203,7 +203,7 @@ class PeerStrategy:
         self._best_f = math.inf
         self._last_f = math.nan
         self._restart(start, self._cfg.initial_step)
-        self._state = OptimiserState.PRE_INIT
+        self._state = DFPState.PRE_INIT
 
     def set_mode(self, mode: SearchMode) -> None:
         """2-D <-> 1-D (t_b held): the search restarts from the best point."""
@@ -306,7 +306,7 @@ class PeerStrategy:
 
     def _record(self, u: np.ndarray, W: float) -> None:
         """Best point: the held one (smoothed) while holding, else the lowest measured."""
-        if self._state is OptimiserState.CONVERGED:
+        if self._state is DFPState.CONVERGED:
             a = self._cfg.best_smoothing
             self._best_f = W if not math.isfinite(self._best_f) else (1 - a) * self._best_f + a * W
         elif W < self._best_f:
@@ -318,7 +318,7 @@ class PeerStrategy:
         self._asked = False
         self._iteration = 0
         self._center = u0.copy()
-        self._state = OptimiserState.GRADIENT
+        self._state = DFPState.GRADIENT
         self._gen = self._run(u0.copy(), step)
         self._req = next(self._gen)
 
@@ -332,12 +332,12 @@ class PeerStrategy:
             u0, step = self._best_u.copy(), self._cfg.recheck_step
             self._iteration = 0
             self.n_reinit += 1
-            self._state = OptimiserState.RECHECK
+            self._state = DFPState.RECHECK
 
     def _hold(self, u: np.ndarray):
         """Hold ``u`` until the monitor sees the level rise."""
         self.n_converged += 1
-        self._state = OptimiserState.CONVERGED
+        self._state = DFPState.CONVERGED
         self._best_u, self._best_f = u.copy(), math.inf
         self._center = u.copy()
         self._monitor.reset()
