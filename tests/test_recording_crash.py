@@ -157,7 +157,8 @@ def test_a_full_disk_is_one_message_and_a_non_zero_exit(tmp_path):
                              "-i", "virtual", "-c", f"full-{os.getpid()}", "--duration", "2"],
                             cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.returncode == 1
-    assert "No space left on device" in result.stdout
+    # the console wraps long lines (a deep tmp path): compare the words
+    assert "No space left on device" in " ".join(result.stdout.split())
     assert "Traceback" not in result.stdout + result.stderr
     # with frames arriving: one RecordingError, raised by the recording loop
     os.symlink("/dev/full", tmp_path / "full.log")

@@ -33,7 +33,7 @@ from ecu_emulator.plant import (EFFECTS, DrivePattern, InjectorParameters, Opera
                                 default_injector, make_effect, simulate_batch)
 from ecu_emulator.plant.materials import MU_0, BHCurve
 
-from .measurement import MeasuredEvent, write_measurement
+from .measurement import MeasuredEvent, Measurement, write_measurement
 
 #: Parameters that differ from injector to injector (the fit frees them all).
 SPREAD_PARAMETERS = (
@@ -123,6 +123,13 @@ def draw_events(cfg: SynthConfig, rng: np.random.Generator) -> tuple[list[Operat
     return ops, pats
 
 
+#: ``simulate-measurement --out X.mf4``: channel names and units of a data
+#: logger (map them back with ``identify --channels``).
+DAQ_CHANNEL_NAMES = {"u_coil_V": "CH1", "i_coil_A": "CH2", "lift_m": "Lift",
+                     "coil_temp_C": "T_coil", "event": "Trigger"}
+DAQ_CHANNEL_UNITS = {"i_coil_A": "mA", "lift_m": "um"}
+
+
 def simulate_measurement(cfg: SynthConfig, out: str | Path,
                          truth_changes: Mapping[str, float] | None = None,
                          truth_curves: Mapping[str, BHCurve] | None = None,
@@ -161,8 +168,16 @@ def simulate_measurement(cfg: SynthConfig, out: str | Path,
             "first_seat_impact_s": _impact_time(tr, "seat"),
         })
     out = Path(out)
-    write_measurement(out, events, {"sample_rate_hz": f"{cfg.sample_rate_hz:g}",
-                                    "source": "bench-tool simulate-measurement (emulated test bench)"})
+    metadata = {"sample_rate_hz": f"{cfg.sample_rate_hz:g}",
+                "source": "bench-tool simulate-measurement (emulated test bench)"}
+    if out.suffix.lower() == ".mf4":
+        # As a data logger writes it: its own channel names and units (the
+        # README's --channels example reads exactly these).
+        from .mdf import write_mdf
+        write_mdf(out, Measurement(metadata=metadata, events=tuple(events)),
+                  names=DAQ_CHANNEL_NAMES, units=DAQ_CHANNEL_UNITS)
+    else:
+        write_measurement(out, events, metadata)
     side = truth_path(out)
     truth = {
         "measurement": out.name,
