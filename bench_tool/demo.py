@@ -63,14 +63,24 @@ def _wait_cycles(client, n: int) -> None:
 
 def run(config: DemoConfig, console: Console) -> int:
     """Run the demo; returns the exit code."""
+    Path(config.out_dir).mkdir(parents=True, exist_ok=True)
+    # The emulator's own log (overrun warnings when the host is busy) would
+    # scroll through the live view; its flags are on the dashboard anyway.
+    # Restored at the end: the demo runs in the caller's process (tests, notebooks).
+    emulator_log = logging.getLogger("ecu_emulator")
+    level_before = emulator_log.level
+    emulator_log.setLevel(logging.ERROR)
+    try:
+        return _run(config, console)
+    finally:
+        emulator_log.setLevel(level_before)
+
+
+def _run(config: DemoConfig, console: Console) -> int:
     from ecu_emulator.can_node import CanNode
     from ecu_emulator.ecu import Ecu, EcuConfig, warm_up
 
     out = Path(config.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    # The emulator's own log (overrun warnings when the host is busy) would
-    # scroll through the live view; its flags are on the dashboard anyway.
-    logging.getLogger("ecu_emulator").setLevel(logging.ERROR)
     rec_path = out / "demo.blf"
     channel = f"bench-demo-{uuid.uuid4().hex[:8]}"
     live = console.is_terminal if config.live is None else config.live

@@ -8,6 +8,7 @@ import uuid
 from pathlib import Path
 
 import can
+import cantools
 import pytest
 
 from bench_tool.cli import main
@@ -15,9 +16,11 @@ from bench_tool.client import BenchClient
 from bench_tool.dashboard import DashboardModel, render_text, sparkline
 from bench_tool.scenario import ScenarioError, ScenarioRunner, load_scenario, parse_scenario
 from ecu_emulator.can_node import CanNode
-from ecu_emulator.ecu import Ecu, EcuConfig
+from ecu_emulator.ecu import Ecu, EcuConfig, warm_up
+from waiting import wait_until
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+DBC = SCENARIOS.parent / "dbc" / "cng_injector.dbc"
 
 
 @pytest.fixture
@@ -25,10 +28,13 @@ def emulator():
     """A running emulator (as fast as possible) on a fresh virtual channel."""
     channel = f"bench-test-{uuid.uuid4().hex[:8]}"
     stop = threading.Event()
+    warm_up()       # as the CLI does: no JIT in the node's first cycle
     with can.Bus(interface="virtual", channel=channel) as bus:
         node = CanNode(Ecu(EcuConfig(), seed=3), bus)
         thread = threading.Thread(target=node.run, args=(stop,), kwargs={"speed": None}, daemon=True)
         thread.start()
+        # running before a one-shot command (1.5 s to answer) is given it
+        wait_until(lambda: node.stats.cycles > 0, 60, "the emulator's first cycle")
         yield channel
         stop.set()
         thread.join(timeout=5)
@@ -36,7 +42,9 @@ def emulator():
 
 @pytest.fixture
 def client(emulator):
-    with can.Bus(interface="virtual", channel=emulator) as bus, BenchClient(bus) as c:
+    # generous: the emulator thread shares two loaded cores with the test run
+    with can.Bus(interface="virtual", channel=emulator) as bus, \
+            BenchClient(bus, response_timeout_s=10.0) as c:
         c.set_operating_point(n_engine_rpm=3000, t_inj_us=4500, u_supply_V=12.0, p_gas_bar=9.3,
                               T_coil_degC=58.7)
         yield c
@@ -55,7 +63,7 @@ def test_one_shot_commands_without_ecu_fail_clearly_and_fast(argv, capsys):
     t0 = time.monotonic()
     code = main(argv + bus_args(f"nobody-{uuid.uuid4().hex[:8]}"))
     assert code == 3
-    assert time.monotonic() - t0 < 5.0
+    assert time.monotonic() - t0 < 15.0     # generous (load): catches a command that hangs
     assert "no ECU answering" in capsys.readouterr().out
 
 
@@ -122,16 +130,16 @@ def test_sparkline_is_log_scaled():
 
 def test_dashboard_shows_all_eight_optimisers(client):
     model = DashboardModel(client).start()
-    try:
-        client.wait_for(lambda: all(client.latest(c) for c in range(1, 5)), 10)
-        time.sleep(1.0)
+
+    def complete_view():        # the model fills as reports arrive: wait for it
         text = render_text(model.snapshot())
+        rows = all(f"│ {cyl} " in text for cyl in "1234")
+        stops = text.count("opening") >= 4 and text.count("closing") >= 4
+        return text if rows and stops and "ECU running" in text and "frames/s" in text else ""
+    try:
+        wait_until(complete_view, 60, "a dashboard with four cylinders' two optimisers")
     finally:
         model.stop()
-    for cyl in "1234":
-        assert f"\n│ {cyl}" in text or f"┃ {cyl}" in text or f"│ {cyl} " in text
-    assert text.count("opening") >= 4 and text.count("closing") >= 4
-    assert "ECU running" in text and "frames/s" in text
 
 
 def test_interactive_keys_change_the_operating_point_on_the_bus(client, tmp_path):
@@ -152,15 +160,26 @@ def test_interactive_keys_change_the_operating_point_on_the_bus(client, tmp_path
             assert abs(client.status().u_supply_meas_V - 13.0) < 0.3
             assert app.model.operating_point["u_supply_V"] == pytest.approx(13.0)
             await pilot.press("s")                      # start recording
-            await pilot.pause(0.5)
+            recorded_from = client.frames_rx
+            while client.frames_rx < recorded_from + 200 and time.monotonic() < deadline + 60:
+                await pilot.pause(0.05)
             await pilot.press("s")                      # stop
             await pilot.press("colon")
             await pilot.press(*"set p 8", "enter")
-            await pilot.pause(0.5)
+            deadline = time.monotonic() + 60            # the ECU measures what was sent
+            while abs(client.status().p_gas_meas_bar - 8.0) >= 0.3 and time.monotonic() < deadline:
+                await pilot.pause(0.1)
+            assert abs(client.status().p_gas_meas_bar - 8.0) < 0.3
             view = render_text(app.model.snapshot())     # what the view is showing
             assert "p_gas_bar 8" in view and "u_supply_V 13" in view
             await pilot.press("q")
-        return app
-    app = asyncio.run(scenario())
-    assert (tmp_path / "session.asc").stat().st_size > 0
-    assert app.model.operating_point["p_gas_bar"] == 8.0
+    asyncio.run(scenario())
+    # the recording holds what the ECU sent meanwhile: its frames, and its status
+    # measuring the 13 V that the keys asked for
+    status = cantools.database.load_file(str(DBC)).get_message_by_name("ECU_Status")
+    frames = list(can.LogReader(str(tmp_path / "session.asc")))
+    assert len(frames) >= 100
+    assert {0x210, 0x211, 0x212, 0x213, status.frame_id} <= {f.arbitration_id for f in frames}
+    supply = [status.decode(f.data)["U_supply_meas_V"] for f in frames
+              if f.arbitration_id == status.frame_id]
+    assert supply == pytest.approx([13.0] * len(supply), abs=0.3)

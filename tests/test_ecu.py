@@ -59,8 +59,14 @@ def test_closed_loop_suppresses_bouncing_at_both_stops(warm):
         w_o = np.median([x.w_open_true for x in late])
         w_c = np.median([x.w_close_true for x in late])
         assert w_o < first.w_open_true / 10 and w_c < first.w_close_true / 10
-        # the observer's Eq. 16 energies track the true Eq. 15 ones
-        assert np.median([x.w_open for x in late]) == pytest.approx(w_o, rel=0.5, abs=3e-5)
+        # The observer's Eq. 16 energies track the true Eq. 15 ones: within 10 % without
+        # brake (W ~ 5e-3, measured within 7 % on seeds 3-5), and the controller's
+        # input shows the reduction too. Near zero it cannot be compared: its noise
+        # floor there (a few 1e-5, closing biased up by ~1.5e-5) exceeds W_true (~1e-5).
+        assert first.w_open == pytest.approx(first.w_open_true, rel=0.1)
+        assert first.w_close == pytest.approx(first.w_close_true, rel=0.1)
+        assert np.median([x.w_open for x in late]) < first.w_open / 10
+        assert np.median([x.w_close for x in late]) < first.w_close / 10
 
 
 def test_converges_after_a_supply_step():
@@ -82,8 +88,13 @@ def test_forced_reinit_restarts_from_the_table():
     run(ecu, 12)
     ctrl = ecu.controller(2)
     expected = ctrl.table.base_pattern(ctrl.op_measured, "opening", ctrl.onset_s("opening"))
-    closing_before = ctrl.optimiser("closing").snapshot().next_y
+    def closing_state():
+        snap = ctrl.optimiser("closing").snapshot()
+        return snap.next_y, snap.y_j, snap.iteration, snap.passes
+    closing_before = closing_state()
+    assert closing_before[2] > 0              # it has moved on from the table
     ecu.request_reinit(2, "opening")
+    assert closing_state() == closing_before  # the other stop is left alone
     # pre-initialisation: the optimiser's offset from the table is zero again
     assert ctrl.optimiser("opening").snapshot().next_y == (0.0, 0.0)
     assert ctrl.optimiser("opening").iteration == 0
@@ -94,7 +105,6 @@ def test_forced_reinit_restarts_from_the_table():
                                                                        abs=5.0)
     assert c2.reinit_reason_open is ReinitReason.BENCH_REQUEST
     assert c2.reinit_reason_close is not ReinitReason.BENCH_REQUEST
-    assert ctrl.optimiser("closing").snapshot().y_j != (0.0, 0.0) or closing_before != (0.0, 0.0)
     assert any("cyl2 reinit opening: bench_request" in d for d in r.decisions)
     assert [d for d in ecu.decisions if d.reinit][-1].reason == "bench_request"
     with pytest.raises(ValueError, match="stop"):

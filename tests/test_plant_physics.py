@@ -82,9 +82,28 @@ def test_force_matches_analytic_value_at_low_flux():
         (m.plunger, m.l_plunger_m, m.a_plunger_m2)))
     phi_expected = PARAMS.coil.n_turns * tr.i_coil_A[j] / (r_gap + r_iron)
     assert tr.flux_Wb[j] == pytest.approx(phi_expected, rel=0.01)
-    f = tr.flux_Wb[j] ** 2 / (2 * MU_0 * m.a_gap_m2)
-    f_expected = phi_expected ** 2 / (2 * MU_0 * m.a_gap_m2)
-    assert f == pytest.approx(f_expected, rel=0.02)
+
+
+def test_needle_leaves_its_seat_when_the_virtual_work_force_exceeds_the_hold_force():
+    """The plant's magnetic force, seen through its motion: the needle lifts off
+    when the force exceeds spring preload + gas force. The force at that moment
+    comes from the magnetic circuit's stored energy, F = -dW/dx at constant flux
+    (virtual work; a central difference of :func:`field_energy_J`), not from the
+    force law under test."""
+    op = OperatingPoint(12.0, 9.3, 20.0)
+    tr = simulate_event(PARAMS, op, DrivePattern(), sample_rate_hz=2e6)
+    mech = PARAMS.mechanics
+    f_hold = mech.f_preload_N + mech.k_gas_N_per_bar * op.p_gas_bar
+
+    def f_virtual_work(phi, dx=1e-9):
+        return -(field_energy_J(PARAMS, phi, dx) - field_energy_J(PARAMS, phi, -dx)) / (2 * dx)
+
+    k = np.nonzero(tr.lift_m > 0)[0][0]         # first sample off the seat
+    # the flux rises monotonically up to the release: the force crossed f_hold in (k-1, k]
+    before, at = f_virtual_work(tr.flux_Wb[k - 1]), f_virtual_work(tr.flux_Wb[k])
+    step = at - before                           # force rise over one sample
+    assert 0 < step < 0.01 * f_hold
+    assert before - step <= f_hold <= at + step, (before, f_hold, at)
 
 
 def test_restitution_law_at_every_impact():

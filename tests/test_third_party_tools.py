@@ -2,35 +2,39 @@
 ``can.logger`` records them from the emulator process over python-can-remote,
 and ``cantools decode`` decodes that log through the project's DBC."""
 
-import re
 import signal
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
+from waiting import PipeReader, wait_until
+
 REPO = Path(__file__).resolve().parents[1]
+URL = r"(ws://127\.0\.0\.1:\d+/)"     # "ecu-emulator: serving ws://127.0.0.1:PORT/"
 
 
 def test_can_logger_and_cantools_decode_read_the_emulator(tmp_path):
     emu = subprocess.Popen(
         [sys.executable, "-m", "ecu_emulator.cli", "--interface", "virtual", "--channel",
-         f"tp-{uuid.uuid4().hex[:8]}", "--serve-remote", "127.0.0.1:0", "--fast", "--duration", "30",
-         "--log-level", "error"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+         f"tp-{uuid.uuid4().hex[:8]}", "--serve-remote", "127.0.0.1:0", "--fast", "--duration", "120",
+         "--log-level", "error"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+        text=True)
     try:
-        url = re.search(r"(ws://127\.0\.0\.1:\d+/)", emu.stdout.readline()).group(1)
+        url = PipeReader(emu.stdout, "emulator stdout").wait_for(URL, 60).group(1)
         log = tmp_path / "emulator.log"
         logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "remote", "-c", url,
-                                   "-f", str(log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 20_000):
-            time.sleep(0.2)
-        logger.send_signal(signal.SIGINT)
-        logger.wait(timeout=10)
+                                   "-f", str(log)], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
+        try:
+            wait_until(lambda: log.exists() and log.stat().st_size >= 20_000, 60,
+                       "can.logger to write 20 kB", interval_s=0.2)
+        finally:
+            logger.send_signal(signal.SIGINT)
+            logger.wait(timeout=30)
     finally:
         emu.send_signal(signal.SIGTERM)
-        emu.wait(timeout=10)
+        emu.wait(timeout=30)
     decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
                               str(REPO / "dbc" / "cng_injector.dbc")], stdin=log.open(),
                              capture_output=True, text=True, timeout=60)
@@ -42,23 +46,21 @@ def test_can_logger_and_cantools_decode_read_the_emulator(tmp_path):
     assert not any("Unknown frame id" in line for line in lines)
 
 
-def _tmux_screen(command: list[str], wait_s: float, needle: str) -> str:
-    """Run a curses tool in a detached tmux pane and return its screen once ``needle`` shows."""
+def _tmux_screen(command: list[str], needles: tuple[str, ...], timeout_s: float = 60) -> str:
+    """Run a curses tool in a detached tmux pane and return its screen once it shows
+    every one of ``needles`` (the tools fill their screens over several refreshes)."""
     session = f"t{uuid.uuid4().hex[:8]}"
     subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "160", "-y", "50",
-                    " ".join(command)], check=True)
+                    " ".join(command)], check=True, timeout=30)
     try:
-        deadline = time.monotonic() + wait_s
-        screen = ""
-        while time.monotonic() < deadline:
-            time.sleep(0.5)
+        def screen_if_complete():
             screen = subprocess.run(["tmux", "capture-pane", "-p", "-t", session],
-                                    capture_output=True, text=True).stdout
-            if needle in screen:
-                break
-        return screen
+                                    capture_output=True, text=True, timeout=30).stdout
+            return screen if all(n in screen for n in needles) else ""
+        return wait_until(screen_if_complete, timeout_s, f"a screen showing {needles}",
+                          interval_s=0.5)
     finally:
-        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
+        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True, timeout=30)
 
 
 def test_cantools_monitor_and_can_viewer_show_the_emulator():
@@ -66,19 +68,18 @@ def test_cantools_monitor_and_can_viewer_show_the_emulator():
     emu = subprocess.Popen(
         [sys.executable, "-m", "ecu_emulator.cli", "--interface", "virtual", "--channel",
          f"tv-{uuid.uuid4().hex[:8]}", "--serve-remote", "127.0.0.1:0", "--speed", "1",
-         "--duration", "60", "--log-level", "error"], cwd=REPO, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True)
+         "--duration", "180", "--log-level", "error"], cwd=REPO, stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL, text=True)
     try:
-        url = re.search(r"(ws://127\.0\.0\.1:\d+/)", emu.stdout.readline()).group(1)
+        url = PipeReader(emu.stdout, "emulator stdout").wait_for(URL, 60).group(1)
+        # cantools lists the decoded messages by name, can.viewer the frame ids
         monitor = _tmux_screen([sys.executable, "-m", "cantools", "monitor", "-i", "remote", "-c", url,
-                                str(REPO / "dbc" / "cng_injector.dbc")], 20, "ECU_Energy(")
-        viewer = _tmux_screen([sys.executable, "-m", "can.viewer", "-i", "remote", "-c", url], 20,
-                              "0x213")
+                                str(REPO / "dbc" / "cng_injector.dbc")],
+                               ("ECU_CoilTemp(", "ECU_Energy(", "W_open:"))
+        viewer = _tmux_screen([sys.executable, "-m", "can.viewer", "-i", "remote", "-c", url],
+                              ("0x200", "0x210", "0x211", "0x212", "0x213"))
     finally:
         emu.send_signal(signal.SIGTERM)
-        emu.wait(timeout=10)
-    # cantools lists the decoded messages by name; the first screen holds these
-    assert "ECU_CoilTemp(" in monitor and "ECU_Energy(" in monitor and "W_open:" in monitor
+        emu.wait(timeout=30)
     assert "Errors: 0" in monitor
-    for frame_id in ("0x200", "0x210", "0x211", "0x212", "0x213"):
-        assert frame_id in viewer
+    assert all(f in viewer for f in ("0x200", "0x210", "0x211", "0x212", "0x213"))
