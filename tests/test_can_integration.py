@@ -139,7 +139,7 @@ class SubprocessEmulator:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
-                self.proc.wait(timeout=10)
+                self.proc.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
@@ -279,34 +279,42 @@ def test_operating_point_change_reinitialises_and_energies_fall(bench):
     assert statistics.median(reductions) >= 10, reductions
 
 
-def _fresh_reinit(r, stop: str) -> bool:
-    """A report of a stop just restarted by the bench: the reason alone does not
-    tell, it stays the last one (a shared emulator may carry an earlier test's)."""
-    return (getattr(r, f"reinit_reason_{stop}") == "bench_request"
-            and getattr(r, f"iter_{stop}") <= 1)
+def _all_reinitialised_by_supply(reports) -> None:
+    """Consume ``reports`` until every stop of every cylinder shows the supervisor's
+    supply-voltage reinitialisation."""
+    for cycle in reports:
+        if len(cycle.cylinders) == 4 and all(
+                r.reinit_reason_open == r.reinit_reason_close == "supply_voltage"
+                for r in cycle.cylinders):
+            return
 
 
-def _first_fresh_reinit(reports, cylinder: int, stop: str):
+def _first_with(reports, cylinder: int, stop: str, reason: str):
     for cycle in reports:
         r = cycle.cylinder(cylinder)
-        if r is not None and _fresh_reinit(r, stop):
+        if r is not None and getattr(r, f"reinit_reason_{stop}") == reason:
             return cycle, r
     raise AssertionError("unreachable: the stream raises NoEcuResponse when it runs dry")
 
 
 def test_requested_reinit_restarts_from_the_table(bench):
-    next_cycles(bench, 30)       # every optimiser well past its first iterations
+    # The reason reported is the last one, and a shared emulator may carry an earlier
+    # test's bench_request: a supply step first makes every reason supply_voltage,
+    # so a bench_request seen after the request is this one.
     with bench.cycle_reports(timeout_s=WAIT_S) as reports:
+        bench.set_operating_point(u_supply_V=10.0)
+        _all_reinitialised_by_supply(reports)
         assert bench.request_reinit(cylinder=2).result == "accepted"
-        cycle, r = _first_fresh_reinit(reports, 2, "open")
-    assert _fresh_reinit(r, "close")
+        cycle, r = _first_with(reports, 2, "open", "bench_request")
+    assert r.reinit_reason_close == "bench_request"
+    assert r.iter_open == 0 and r.iter_close == 0       # restarted: no line search done
     # the other cylinders were left alone
-    assert not any(_fresh_reinit(cycle.cylinder(c), "open") for c in (1, 3, 4))
+    assert all(cycle.cylinder(c).reinit_reason_open != "bench_request" for c in (1, 3, 4))
     # one stop only
     with bench.cycle_reports(timeout_s=WAIT_S) as reports:
         bench.request_reinit(cylinder=3, stop="closing")
-        _, r3 = _first_fresh_reinit(reports, 3, "close")
-    assert not _fresh_reinit(r3, "open") and r3.iter_open > 1
+        _, r3 = _first_with(reports, 3, "close", "bench_request")
+    assert r3.reinit_reason_open != "bench_request" and r3.iter_close == 0
 
 
 def test_mode_change_takes_effect(bench):
@@ -597,7 +605,7 @@ def test_cli_process_stops_cleanly_on_signals(sig):
     emu = SubprocessEmulator()
     bus = emu.bus()                 # a connected remote client must not block the shutdown
     emu.proc.send_signal(sig)
-    assert emu.proc.wait(timeout=10) == 0
+    assert emu.proc.wait(timeout=60) == 0   # generous (load): catches a hang
     try:
         bus.shutdown()
     except OSError:

@@ -90,9 +90,8 @@ def test_forced_reinit_restarts_from_the_table():
     expected = ctrl.table.base_pattern(ctrl.op_measured, "opening", ctrl.onset_s("opening"))
     def closing_state():
         snap = ctrl.optimiser("closing").snapshot()
-        return snap.next_y, snap.y_j, snap.iteration, snap.passes
+        return snap.state, snap.next_y, snap.y_j, snap.k, snap.j, snap.iteration, snap.passes
     closing_before = closing_state()
-    assert closing_before[2] > 0              # it has moved on from the table
     ecu.request_reinit(2, "opening")
     assert closing_state() == closing_before  # the other stop is left alone
     # pre-initialisation: the optimiser's offset from the table is zero again

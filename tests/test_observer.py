@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -89,23 +91,40 @@ def test_resistance_error_needs_the_charge_term(traces):
 
 @pytest.mark.parametrize("name", ["no_brake", "braked"])
 def test_eq16_energy_agrees_with_eq15(traces, name):
+    """Without noise the Eq. 16 energy is the Eq. 15 one within 10 % (measured: within
+    1 % without brake, 1-7 % with). With the ADC's noise it scatters by its own
+    standard deviation sigma (measured over 12 noise seeds: 2.6 % of W without brake,
+    ~5e-6 J with brake, where W is about as small) and is biased up by about one
+    sigma (noise adds energy): each seed within [-4 sigma, +5 sigma] of that band."""
     tr = traces[name]
-    rec, _ = observe(tr, noise=True)
     for stop in ("pole", "seat"):
-        w15, w16 = tr.bouncing_energy(stop), rec.bouncing_energy(stop)
-        # within 15 % or, near zero, within the observer's noise floor
-        assert abs(w16 - w15) < max(0.15 * w15, 2e-5), (stop, w15, w16)
+        w15 = tr.bouncing_energy(stop)
+        clean = observe(tr, noise=False)[0].bouncing_energy(stop)
+        assert clean == pytest.approx(w15, rel=0.1), (stop, w15, clean)
+        noisy = np.array([observe(tr, noise=True, seed=s)[0].bouncing_energy(stop)
+                          for s in range(1, 13)])
+        sigma = float(np.std(noisy))
+        assert sigma < 0.05 * traces["no_brake"].bouncing_energy(stop)
+        lo, hi = 0.9 * w15 - 4 * sigma, 1.1 * w15 + 5 * sigma
+        assert np.all((noisy > lo) & (noisy < hi)), (stop, w15, sigma, noisy)
 
 
 def test_observer_needs_no_lift_or_flux(traces):
-    """The reconstruction depends only on the sampled event: the same event
-    gives the same lift whatever the plant trace's hidden fields are."""
+    """The reconstruction uses only what the ECU measures (coil voltage and current,
+    supply): the plant trace's hidden fields (lift, flux, velocity, impacts) poisoned
+    with NaN give the same reconstruction, bit for bit, as the true trace, and that
+    reconstruction does follow the true lift."""
     tr = traces["braked"]
-    acq = Acquisition(1, AcquisitionConfig(noise=False), seed=0)
-    ev = acq.sample_event(0, tr)
-    rec1 = PositionObserver().reconstruct(ev, 5.3)
-    rec2 = PositionObserver().reconstruct(ev, 5.3)
-    np.testing.assert_array_equal(rec1.lift_m, rec2.lift_m)
+    nan = np.full(tr.t_s.shape, np.nan)
+    blind = dataclasses.replace(tr, lift_m=nan, flux_Wb=nan, velocity_m_s=nan, impacts=(),
+                                n_impacts_total=0)
+    rec_true = PositionObserver().reconstruct(
+        Acquisition(1, AcquisitionConfig(noise=False), seed=0).sample_event(0, tr), 5.3)
+    rec_blind = PositionObserver().reconstruct(
+        Acquisition(1, AcquisitionConfig(noise=False), seed=0).sample_event(0, blind), 5.3)
+    np.testing.assert_array_equal(rec_blind.lift_m, rec_true.lift_m)
+    np.testing.assert_array_equal(rec_blind.flux_Wb, rec_true.flux_Wb)
+    assert lift_error_stats(tr.t_s, tr.lift_m, rec_blind)["rms_m"] < 2e-6
 
 
 # ------------------------------------------------------------- temperature
