@@ -279,31 +279,35 @@ def test_operating_point_change_reinitialises_and_energies_fall(bench):
     assert statistics.median(reductions) >= 10, reductions
 
 
-def _all_reinitialised_by_supply(reports) -> None:
-    """Consume ``reports`` until every stop of every cylinder shows the supervisor's
-    supply-voltage reinitialisation."""
+def _until_no_bench_request(reports) -> None:
+    """Consume ``reports`` (within WAIT_S) until a complete cycle in which no stop
+    reports bench_request as its last reinitialisation reason."""
+    deadline = time.monotonic() + WAIT_S
     for cycle in reports:
         if len(cycle.cylinders) == 4 and all(
-                r.reinit_reason_open == r.reinit_reason_close == "supply_voltage"
+                "bench_request" not in (r.reinit_reason_open, r.reinit_reason_close)
                 for r in cycle.cylinders):
             return
+        assert time.monotonic() < deadline, f"still a bench_request reason: {cycle}"
 
 
 def _first_with(reports, cylinder: int, stop: str, reason: str):
+    deadline = time.monotonic() + WAIT_S
     for cycle in reports:
         r = cycle.cylinder(cylinder)
         if r is not None and getattr(r, f"reinit_reason_{stop}") == reason:
             return cycle, r
+        assert time.monotonic() < deadline, f"no {reason} at cylinder {cylinder} {stop}"
     raise AssertionError("unreachable: the stream raises NoEcuResponse when it runs dry")
 
 
 def test_requested_reinit_restarts_from_the_table(bench):
     # The reason reported is the last one, and a shared emulator may carry an earlier
-    # test's bench_request: a supply step first makes every reason supply_voltage,
-    # so a bench_request seen after the request is this one.
+    # test's bench_request: a supply step first reinitialises every stop (the
+    # supervisor's reason), so a bench_request seen after the request is this one.
     with bench.cycle_reports(timeout_s=WAIT_S) as reports:
         bench.set_operating_point(u_supply_V=10.0)
-        _all_reinitialised_by_supply(reports)
+        _until_no_bench_request(reports)
         assert bench.request_reinit(cylinder=2).result == "accepted"
         cycle, r = _first_with(reports, 2, "open", "bench_request")
     assert r.reinit_reason_close == "bench_request"

@@ -31,7 +31,7 @@ def test_can_logger_and_cantools_decode_read_the_emulator(tmp_path):
                        "can.logger to write 20 kB", interval_s=0.2)
         finally:
             logger.send_signal(signal.SIGINT)
-            logger.wait(timeout=30)
+            logger.wait(timeout=120)   # generous: it writes its file on the way out
     finally:
         emu.send_signal(signal.SIGTERM)
         emu.wait(timeout=30)
