@@ -1,8 +1,21 @@
-"""Shared pytest fixtures."""
+"""Shared pytest fixtures and the run's set-up."""
 
+import os
 from pathlib import Path
 
 import pytest
+
+
+def pytest_configure(config):
+    """On the xdist controller, before the workers start: compile the plant's numba
+    kernel once, so that the workers load it from numba's on-disk cache instead of
+    compiling and writing it at the same time. numba's cache is not safe for
+    concurrent writers (numba/numba#10128); seen here after the kernel's source
+    changed as ``RuntimeError: In 'NRT_adapt_ndarray_to_python', 'descr' is NULL``
+    in every later plant call of one worker."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None and getattr(config.option, "numprocesses", None):
+        from ecu_emulator.ecu import warm_up
+        warm_up()
 
 
 @pytest.fixture(scope="session")
