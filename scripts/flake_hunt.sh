@@ -42,7 +42,8 @@ for i in $(seq 1 "$n_runs"); do
         >"$out" 2>&1
     rc=$?
     dt=$(( $(date +%s) - t0 ))
-    summary="$(grep -E '^=+ .*(passed|failed|error).* in [0-9.]+s' "$out" | tail -1 | tr -d '=' | xargs)"
+    # pytest's last line: "N passed, M failed in Ts" (framed by "=" without -q)
+    summary="$(grep -E '(passed|failed|error).* in [0-9.]+s' "$out" | tail -1 | tr -d '=' | xargs)"
     [ "$rc" -eq 0 ] && green=$((green + 1))
     echo "run $i/$n_runs seed=$seed rc=$rc wall=${dt}s rev=$(git -C "$here" describe --always --dirty 2>/dev/null) :: ${summary:-no summary}" | tee -a "$log"
     grep -E '^(FAILED|ERROR) ' "$out" | sed 's/^/    /' | tee -a "$log"
