@@ -35,7 +35,11 @@ def simulate_event_reference(params: InjectorParameters, op: OperatingPoint | No
         raise ValueError("the reference solver does not support the hysteresis effect")
     P = pack_parameters(params, op, effects)
     bh, b_max = bh_tables(params)
-    D = k.derived_constants(P, bh, b_max)
+    # The plain-Python body, not the numba dispatcher: called from Python, an
+    # overload of it compiled inside the fast kernels could be picked and fail to
+    # box its array ("NRT_adapt_ndarray_to_python: descr is NULL", seen in one
+    # test worker after others); a handful of divisions needs no JIT.
+    D = k.derived_constants.py_func(P, bh, b_max)
     stroke = P[k.P_STROKE]
     edge_t, edge_s = pattern.edges(params.power_stage.sense_stage)
     t_end = pattern.t_end_s
