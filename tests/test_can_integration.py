@@ -343,7 +343,7 @@ def test_manual_override_obeyed_and_rejected_outside_safe_limits(bench):
     want = (round(base.t_p_o_us) + 10, round(base.t_b_o_us), round(base.t_p_c_us) + 5,
             round(base.t_b_c_us))
     bench.set_manual_pattern(1, *want)
-    r = bench.wait_for(lambda: (x := bench.latest(1)) and x.state_open == "manual" and x, WAIT_S)
+    bench.wait_for(lambda: (x := bench.latest(1)) and x.state_open == "manual" and x, WAIT_S)
     got = bench.wait_for(lambda: (x := bench.latest(1)) and x.pattern is not None and (
         round(x.pattern.t_p_o_us), round(x.pattern.t_b_o_us), round(x.pattern.t_p_c_us),
         round(x.pattern.t_b_c_us)) == want and x, WAIT_S)
