@@ -112,6 +112,9 @@ class SafeLimits:
     t_b_o: tuple[float, float]
     t_p_c: tuple[float, float]
     t_b_c: tuple[float, float]
+    # Built by __post_init__; not compared, hashed or shown: equality stays the four ranges'.
+    _boxes: dict[str, PatternBounds] = field(init=False, repr=False, compare=False)
+    _box_arrays: dict[str, tuple[np.ndarray, np.ndarray]] = field(init=False, repr=False, compare=False)
 
     @classmethod
     def from_window(cls, t_inj_s: float, t_record_after_off_s: float,
@@ -135,7 +138,7 @@ class SafeLimits:
 
     def __post_init__(self) -> None:
         # The boxes are asked for several times per cycle: built once (the
-        # limits are frozen). Not fields: equality stays the four ranges'.
+        # limits are frozen).
         boxes = {"opening": PatternBounds((self.t_p_o[0], self.t_b_o[0]),
                                           (self.t_p_o[1], self.t_b_o[1])),
                  "closing": PatternBounds((self.t_p_c[0], self.t_b_c[0]),

@@ -61,6 +61,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import EllipsisType
+from typing import cast
 
 import numpy as np
 
@@ -109,8 +111,8 @@ class MagneticModel:
         # Up to 2.5 T in the narrowest section: far beyond any working flux.
         self._phi_max = 2.5 * min(a for _, _, a in iron)
         self._phi_grid = np.linspace(0.0, self._phi_max, self.TABLE_POINTS)
-        self._theta_grid = sum(length * curve.h_of_b(self._phi_grid / area)
-                               for curve, length, area in iron)
+        self._theta_grid = cast(np.ndarray, sum(length * curve.h_of_b(self._phi_grid / area)
+                                                for curve, length, area in iron))
         # np.interp's interval slopes (the same quotients it computes) and
         # the points per Wb, for the kernels' look-up.
         self._theta_slopes = np.append(np.diff(self._theta_grid) / np.diff(self._phi_grid), 0.0)
@@ -122,8 +124,10 @@ class MagneticModel:
         """Air gap [m] at lift [m] (DESIGN.md: g = g_residual + stroke - x)."""
         return self.g_residual_m + self.stroke_m - np.asarray(lift_m, float)
 
-    def _kernel_args(self) -> tuple:
-        """The model as the kernels take it (after ``n_turns``)."""
+    def _kernel_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                    float, float, float, float, float, float]:
+        """The model as the kernels take it (after ``n_turns``); a fixed-length
+        tuple so that mypy can check the kernels' argument counts."""
         return (self._phi_grid, self._theta_grid, self._theta_slopes, self._grid_inv,
                 self._phi_max, self._slope_end, self._r_gap_per_m, self.g_residual_m,
                 self.stroke_m)
@@ -439,7 +443,7 @@ class PositionObserver:
         self._drift_code = _DRIFT_CODES[self.config.drift_model]
 
     def reconstruct(self, event: SampledEvent, r_coil_ohm: float,
-                    steady: SteadyState | None | object = ...) -> Reconstruction:
+                    steady: SteadyState | None | EllipsisType = ...) -> Reconstruction:
         """Reconstruct flux and lift of one event with coil resistance ``r_coil_ohm`` [ohm].
 
         ``steady``: the event's open steady state if the caller already has
@@ -453,13 +457,13 @@ class PositionObserver:
             steady = find_steady_state(event, c.t_window_s, c.t_guard_s, c.max_rel_change)
         edges = np.array([e for e in event.edges_s if e > 0.0], dtype=float)
         has_ss = steady is not None
+        ss = (steady.t_start_s, steady.t_end_s, steady.i_A) if steady is not None else (0.0, 0.0, 0.0)
         args = (model.n_turns, *model._kernel_args())
         phi_raw, q, i_f, cuts, n_a, anchors_t, anchors_w, anchors_e, two_term, system = \
             _k.reconstruct_anchors(
                 event.t_s, event.u_coil_V, event.i_coil_A, edges, float(r_coil_ohm), *args,
                 c.i_min_A, c.t_end_avg_s, self._drift_code, c.use_open_state, c.smoothing,
-                c.rest_tolerance, c.open_fraction, has_ss, steady.t_start_s if has_ss else 0.0,
-                steady.t_end_s if has_ss else 0.0, steady.i_A if has_ss else 0.0)
+                c.rest_tolerance, c.open_fraction, has_ss, *ss)
         c0 = c1 = 0.0
         if two_term:
             # Two error terms through the two anchors: a scale error of the

@@ -204,7 +204,7 @@ def run_injector(task: InjectorTask) -> dict:
     points = run_schedule(ecu, spec)
     no_brake = PulsePatternUs(0.0, 0.0, 0.0, 0.0)
     bests: dict[tuple, Any] = {}
-    out_points = []
+    out_points: list[dict[str, Any]] = []
     for pt in points:
         key = (pt.op, pt.t_inj_us)
         if key not in bests:

@@ -27,9 +27,8 @@ may change the order.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
 
-from ..dfp import DFPConfig, DFPOptimiser, SearchMode
+from ..dfp import DFPConfig, DFPOptimiser, SearchMode, Vector
 from .base import PeerConfig, PeerStrategy
 from .bayes import BayesConfig, BayesStrategy
 from ..monitor import LevelMonitor, MonitorConfig
@@ -41,7 +40,7 @@ __all__ = ["DEFAULT_STRATEGY", "STRATEGIES", "BayesConfig", "LevelMonitor", "Mon
            "make_strategy", "strategy_config"]
 
 #: name -> (class, config class)
-STRATEGIES: dict[str, tuple[type, type]] = {
+STRATEGIES: dict[str, tuple[type, type[DFPConfig] | type[PeerConfig]]] = {
     "dfp": (DFPOptimiser, DFPConfig),
     "bayes": (BayesStrategy, BayesConfig),
     "nelder_mead": (NelderMeadStrategy, NelderMeadConfig),
@@ -71,7 +70,7 @@ def strategy_config(name: str, config=None, **common):
     return dataclasses.replace(cfg, **common) if common else cfg
 
 
-def make_strategy(name: str, start: Sequence[float], bounds, noise: float | None = None,
+def make_strategy(name: str, start: Vector, bounds, noise: float | None = None,
                   mode: SearchMode = SearchMode.TWO_D, config=None, **common) -> Strategy:
     """A strategy by name: ``start`` [t_p, t_b] [s], ``bounds`` (``lo``/``hi``
     [s]), ``noise`` [W] the prior standard deviation of one measurement
@@ -84,7 +83,7 @@ def make_strategy(name: str, start: Sequence[float], bounds, noise: float | None
     return cls(start, bounds, strategy_config(name, config, **common), mode)
 
 
-def _lookup(name: str) -> tuple[type, type]:
+def _lookup(name: str) -> tuple[type, type[DFPConfig] | type[PeerConfig]]:
     try:
         return STRATEGIES[name]
     except KeyError:

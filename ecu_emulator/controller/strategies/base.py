@@ -39,7 +39,7 @@ from typing import Generator, Sequence
 
 import numpy as np
 
-from ..dfp import DFPSnapshot, DFPState, PatternBounds, SearchMode
+from ..dfp import DFPSnapshot, DFPState, PatternBounds, SearchMode, Vector, _pair
 from ..monitor import LevelMonitor, MonitorConfig
 
 __all__ = ["PeerConfig", "PeerStrategy", "Search"]
@@ -106,8 +106,12 @@ class PeerStrategy:
     #: registry name, set by subclasses
     name = "peer"
     config_type: type[PeerConfig] = PeerConfig
+    # set by reset() / _restart(), which __init__ calls
+    _state: DFPState
+    _req: np.ndarray
+    _gen: Generator[np.ndarray, float, None]
 
-    def __init__(self, y0: Sequence[float], bounds, config: PeerConfig | None = None,
+    def __init__(self, y0: Vector, bounds, config: PeerConfig | None = None,
                  mode: SearchMode = SearchMode.TWO_D) -> None:
         self._cfg = config if config is not None else self.config_type()
         self._scale = np.asarray(self._cfg.scale_s, float)
@@ -157,8 +161,7 @@ class PeerStrategy:
 
     @property
     def bounds(self) -> PatternBounds:
-        return PatternBounds(tuple(float(v) for v in self._lo_s),
-                             tuple(float(v) for v in self._hi_s))
+        return PatternBounds(_pair(self._lo_s), _pair(self._hi_s))
 
     def ask(self) -> np.ndarray:
         """Pattern [t_p, t_b] [s] for the next cycle, inside the bounds."""
@@ -189,7 +192,7 @@ class PeerStrategy:
         self._record(self._req, W)
         self._req = self._gen.send(W)
 
-    def reset(self, y0: Sequence[float], mode: SearchMode | None = None) -> None:
+    def reset(self, y0: Vector, mode: SearchMode | None = None) -> None:
         """Restart from ``y0`` [s]: everything measured is forgotten."""
         if mode is not None:
             self._mode = SearchMode(mode)
@@ -241,10 +244,10 @@ class PeerStrategy:
         g = self._grad_estimate()
         return DFPSnapshot(
             state=self._state, mode=self._mode,
-            next_y=tuple(float(v) for v in self._to_s(self._clip(self._req))),
-            y_j=tuple(float(v) for v in self._to_s(self._center)),
-            best_y=tuple(float(v) for v in self.best_y), best_W=self._best_f,
-            last_W=self._last_f, grad=tuple(float(v) for v in g),
+            next_y=_pair(self._to_s(self._clip(self._req))),
+            y_j=_pair(self._to_s(self._center)),
+            best_y=_pair(self.best_y), best_W=self._best_f,
+            last_W=self._last_f, grad=_pair(g),
             grad_norm=float(np.linalg.norm(g)), C=((0.0, 0.0), (0.0, 0.0)), k=0, j=0,
             iteration=self._iteration, passes=0, n_measurements=self.n_measurements,
             n_invalid=self.n_invalid, n_takebacks=0, n_probe_repeats=0,

@@ -29,6 +29,7 @@ import math
 import warnings
 from collections import deque
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -69,7 +70,7 @@ class BayesStrategy(PeerStrategy):
         from sklearn.gaussian_process import GaussianProcessRegressor
         from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
 
-        cfg: BayesConfig = self._cfg
+        cfg = cast(BayesConfig, self._cfg)
         act = self._active()
         ls = np.asarray(cfg.length_scale, float)[act]
         kernel = (ConstantKernel(1.0, (1e-2, 1e2)) *
@@ -110,11 +111,12 @@ class BayesStrategy(PeerStrategy):
 
     def _candidates(self, u0: np.ndarray, act: np.ndarray, inc: np.ndarray) -> np.ndarray:
         """Grid over the trust region around ``inc`` within the box (active coordinates)."""
-        r = self._cfg.max_step
+        cfg = cast(BayesConfig, self._cfg)
+        r = cfg.max_step
         axes = []
         for k, i in enumerate(act):
             lo = max(self._lo[i], inc[k] - r)
             hi = min(self._hi[i], inc[k] + r)
-            axes.append(np.unique(np.append(np.linspace(lo, hi, self._cfg.grid), inc[k])))
+            axes.append(np.unique(np.append(np.linspace(lo, hi, cfg.grid), inc[k])))
         mesh = np.meshgrid(*axes, indexing="ij")
         return np.stack([m.ravel() for m in mesh], axis=1)

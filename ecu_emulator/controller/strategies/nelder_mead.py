@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -53,7 +54,7 @@ class NelderMeadStrategy(PeerStrategy):
     config_type = NelderMeadConfig
 
     def _search(self, u0: np.ndarray, step: float) -> Search:
-        cfg: NelderMeadConfig = self._cfg
+        cfg = cast(NelderMeadConfig, self._cfg)
         act = self._active()
         n = act.size
         x0 = u0[act].copy()

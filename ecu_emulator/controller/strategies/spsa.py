@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -54,7 +55,7 @@ class SPSAStrategy(PeerStrategy):
         return self._g_est.copy()
 
     def _search(self, u0: np.ndarray, step: float) -> Search:
-        cfg: SPSAConfig = self._cfg
+        cfg = cast(SPSAConfig, self._cfg)
         act = self._active()
         theta = u0.copy()
         c0 = cfg.c if cfg.c is not None else step
