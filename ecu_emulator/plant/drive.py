@@ -89,11 +89,13 @@ class DrivePattern:
         if bc is not None and bc.t_b_s > 0:
             times += [self.t_inj_s + bc.t_p_s, self.t_inj_s + bc.t_p_s + bc.t_b_s]
             states += [on, off]
-        t = np.asarray(times, dtype=float)
-        s = np.asarray(states, dtype=np.int64)
-        # A brake at position 0 coincides with an edge; keep the later state only.
-        keep = np.append(t[1:] > t[:-1], True)
-        return t[keep], s[keep]
+        # A brake at position 0 coincides with an edge; keep the later state
+        # only (plain floats: called twice per event, numpy's per-call cost
+        # on a handful of values is most of the time).
+        last = len(times) - 1
+        keep = [k for k in range(last + 1) if k == last or times[k + 1] > times[k]]
+        return (np.array([times[k] for k in keep], dtype=float),
+                np.array([states[k] for k in keep], dtype=np.int64))
 
     def with_brakes(self, t_p_o: float | None = None, t_b_o: float | None = None,
                     t_p_c: float | None = None, t_b_c: float | None = None) -> "DrivePattern":

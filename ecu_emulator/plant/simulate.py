@@ -118,15 +118,16 @@ def _n_samples(pattern: DrivePattern, sample_rate_hz: float) -> int:
 def _to_trace(out: np.ndarray, imp: np.ndarray, n_imp: int, n: int, sample_dt: float,
               params: InjectorParameters, op: OperatingPoint, pattern: DrivePattern,
               effects: tuple[Effect, ...], resistance: float) -> Trace:
-    out = out[:n]
+    # One transposed copy: each column becomes a contiguous row of it (one
+    # copy instead of one strided copy per signal; the same numbers).
+    cols = np.ascontiguousarray(out[:n].T)
     stored = min(n_imp, imp.shape[0])
-    impacts = tuple(Impact(float(r[0]), float(r[1]), float(r[2]), "pole" if r[3] > 0 else "seat")
-                    for r in imp[:stored])
+    impacts = tuple(Impact(t, v0, v1, "pole" if s > 0 else "seat")
+                    for t, v0, v1, s in imp[:stored].tolist())
     return Trace(
-        t_s=np.arange(n) * sample_dt, u_coil_V=out[:, k.OUT_U].copy(),
-        i_coil_A=out[:, k.OUT_I].copy(), flux_Wb=out[:, k.OUT_PHI].copy(),
-        lift_m=out[:, k.OUT_X].copy(), velocity_m_s=out[:, k.OUT_V].copy(),
-        drive=out[:, k.OUT_DRIVE].astype(np.int8), impacts=impacts, n_impacts_total=int(n_imp),
+        t_s=np.arange(n) * sample_dt, u_coil_V=cols[k.OUT_U], i_coil_A=cols[k.OUT_I],
+        flux_Wb=cols[k.OUT_PHI], lift_m=cols[k.OUT_X], velocity_m_s=cols[k.OUT_V],
+        drive=cols[k.OUT_DRIVE].astype(np.int8), impacts=impacts, n_impacts_total=int(n_imp),
         stroke_m=params.mechanics.stroke_m, pattern=pattern, operating_point=op,
         resistance_ohm=resistance, effects=effects)
 
@@ -151,6 +152,12 @@ def simulate_event(params: InjectorParameters, op: OperatingPoint | None = None,
     return _to_trace(out, imp, n_imp, n, sample_dt, params, op, pattern, effects, p[k.P_R_COIL])
 
 
+def _is_sequence(x: object) -> bool:
+    """``isinstance(x, Sequence)``, with lists and tuples (the usual case)
+    answered before the abstract-class check, which costs microseconds."""
+    return isinstance(x, (list, tuple)) or isinstance(x, Sequence)
+
+
 def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
                    ops: Sequence[OperatingPoint], patterns: DrivePattern | Sequence[DrivePattern],
                    effects: Iterable[Effect] = (), sample_rate_hz: float = SAMPLE_RATE_HZ,
@@ -161,8 +168,8 @@ def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
     event. All events share the B-H curves of the first parameter set.
     """
     n_ev = len(ops)
-    plist = list(params) if isinstance(params, Sequence) else [params] * n_ev
-    pats = list(patterns) if isinstance(patterns, Sequence) else [patterns] * n_ev
+    plist = list(params) if _is_sequence(params) else [params] * n_ev
+    pats = list(patterns) if _is_sequence(patterns) else [patterns] * n_ev
     if len(plist) != n_ev or len(pats) != n_ev:
         raise ValueError("params and patterns must be one value or one per operating point")
     effects = tuple(effects)
