@@ -70,7 +70,7 @@ from ..ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReas
 from ..plant.energy import EnergyWindow
 from ..plant.parameters import InjectorParameters, default_injector
 from .acquisition import SampledEvent
-from .dfp import DFPConfig, PatternBounds, SearchMode
+from .dfp import DFPConfig, PatternBounds, SearchMode, same_array
 from .dfp import OptimiserState as DFPState
 from .strategies import STRATEGIES, Strategy, make_strategy
 from .lookup_table import LookupTable, Stop
@@ -732,7 +732,7 @@ class CylinderController:
                 hi[i] = max(min(hi[i], best[i] + 0.5 * d), best[i] + 0.5 * min_gap[i])
             elif d < -min_gap[i]:
                 lo[i] = min(max(lo[i], best[i] + 0.5 * d), best[i] - 0.5 * min_gap[i])
-        if np.array_equal(lo, st.box_lo) and np.array_equal(hi, st.box_hi):
+        if same_array(lo, st.box_lo) and same_array(hi, st.box_hi):
             return
         st.box_lo, st.box_hi = lo, hi
         st.n_fences += 1

@@ -150,6 +150,16 @@ def dfp_update(C: np.ndarray, p: np.ndarray, q: np.ndarray,
     return 0.5 * (C_new + C_new.T), True
 
 
+def same_array(a, b) -> bool:
+    """``same_array(a, b)`` (same shape, equal elements, NaN unequal)
+    without its per-call cost, which dominated the optimisers' checks on
+    their two-element points. Two ndarrays are compared as Python lists
+    (fresh float objects, so NaN stays unequal); anything else goes to numpy."""
+    if type(a) is np.ndarray and type(b) is np.ndarray:
+        return a.shape == b.shape and a.tolist() == b.tolist()
+    return bool(same_array(a, b))
+
+
 @dataclass(frozen=True)
 class DFPTrace:
     """Result of :func:`dfp_minimise`: the points ``y_j`` and matrices ``C_j``
@@ -723,7 +733,7 @@ class DFPOptimiser:
             self._state = OptimiserState.GRADIENT
         z = self._req.z
         zc = np.minimum(np.maximum(z, self._lo), self._hi)
-        if not self._asked and not np.array_equal(zc, z):
+        if not self._asked and not same_array(zc, z):
             self.n_clipped += 1
         self._req.z = zc
         self._asked = True
@@ -794,7 +804,7 @@ class DFPOptimiser:
         self._restart_at(self._best_z, f=None, fresh_step=self._cfg.initial_step)
         self._state = OptimiserState.PRE_INIT
         # The start point itself counts as clipped if it was outside the box.
-        if not np.array_equal(self._best_z, z0):
+        if not same_array(self._best_z, z0):
             self.n_clipped += 1
 
     def set_mode(self, mode: SearchMode) -> None:
@@ -814,25 +824,25 @@ class DFPOptimiser:
         forgotten, and the search restarts there; a pending plan that would
         leave the box restarts from the (clipped) best point."""
         lo, hi = self._scaled_box(bounds)
-        if np.array_equal(lo, self._lo) and np.array_equal(hi, self._hi):
+        if same_array(lo, self._lo) and same_array(hi, self._hi):
             return
         act_old = self._active()
         self._lo, self._hi = lo, hi
         zb = self._clip(self._best_z)
-        if not np.array_equal(zb, self._best_z):
+        if not same_array(zb, self._best_z):
             self._best_z = zb
             self._best_f = math.inf
             self._restart_at(zb, f=None, fresh_step=self._cfg.initial_step)
             return
         f = self._best_f if math.isfinite(self._best_f) else None
-        if not np.array_equal(act_old, self._active()):
+        if not same_array(act_old, self._active()):
             # A coordinate froze or thawed: C has the wrong size, restart.
             self._restart_at(self._best_z, f=f, fresh_step=self._cfg.initial_step)
             return
         if self._state is OptimiserState.CONVERGED:
             return
-        if not np.array_equal(self._clip(self._req.z), self._req.z) or \
-                not np.array_equal(self._clip(self._z), self._z):
+        if not same_array(self._clip(self._req.z), self._req.z) or \
+                not same_array(self._clip(self._z), self._z):
             self._restart_at(self._best_z, f=f, fresh_step=self._cfg.initial_step)
 
     def translate(self, delta_s: Sequence[float], bounds: _Bounds) -> None:
@@ -913,7 +923,7 @@ class DFPOptimiser:
         """Track the best point. Probes never become best (they are
         perturbations); repeated measurements of the best point are
         smoothed; ``force`` accepts a confirmed level change."""
-        if np.array_equal(z, self._best_z) and math.isfinite(self._best_f):
+        if same_array(z, self._best_z) and math.isfinite(self._best_f):
             if force:
                 self._best_f = W
             elif not self._is_spike(W):
@@ -1000,7 +1010,7 @@ class DFPOptimiser:
                 # level change (operating point moved), not a spike.
                 self._record_best(req.z, W, force=self._is_spike(W))
                 self._after_takeback = False
-                self._f = self._best_f if np.array_equal(req.z, self._best_z) else W
+                self._f = self._best_f if same_array(req.z, self._best_z) else W
             elif self._base_is_new and self._is_spike(W):
                 self._take_back()
                 return

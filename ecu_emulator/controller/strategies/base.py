@@ -39,7 +39,7 @@ from typing import Generator, Sequence
 
 import numpy as np
 
-from ..dfp import DFPSnapshot, OptimiserState, PatternBounds, SearchMode
+from ..dfp import DFPSnapshot, OptimiserState, PatternBounds, SearchMode, same_array
 from ..monitor import LevelMonitor, MonitorConfig
 
 __all__ = ["PeerConfig", "PeerStrategy", "Search"]
@@ -165,7 +165,7 @@ class PeerStrategy:
         if self._state is OptimiserState.PRE_INIT:
             self._state = OptimiserState.GRADIENT
         uc = self._clip(self._req)
-        if not self._asked and not np.array_equal(uc, self._req):
+        if not self._asked and not same_array(uc, self._req):
             self.n_clipped += 1
         self._req = uc
         self._asked = True
@@ -197,7 +197,7 @@ class PeerStrategy:
         if not np.all(np.isfinite(u0)):
             raise ValueError(f"start pattern {tuple(y0)} is not finite")
         start = self._clip(u0)
-        if not np.array_equal(start, u0):
+        if not same_array(start, u0):
             self.n_clipped += 1
         self._best_u = start
         self._best_f = math.inf
@@ -217,10 +217,10 @@ class PeerStrategy:
         restarts there (its energy forgotten)."""
         lo_old, hi_old = self._lo.copy(), self._hi.copy()
         self._set_box(bounds)
-        if np.array_equal(lo_old, self._lo) and np.array_equal(hi_old, self._hi):
+        if same_array(lo_old, self._lo) and same_array(hi_old, self._hi):
             return
         ub = self._clip(self._best_u)
-        if not np.array_equal(ub, self._best_u):
+        if not same_array(ub, self._best_u):
             self._best_u = ub
             self._best_f = math.inf
             self._restart(ub, self._cfg.initial_step)
