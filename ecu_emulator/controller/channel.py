@@ -651,18 +651,20 @@ class CylinderController:
         # (they depend on the operating point: a cylinder's offset from the
         # nominal onset is not the same at 10 V and 13.5 V), so a return to
         # an operating point expects the onset seen there.
+        nominal = self.table.nominal_onset_s(self._op, stop)
         if self.config.onset_learning > 0:
-            before = self.table.nominal_onset_s(self._op, stop)
+            before = nominal
             self.table.onsets.learn(self._op, _table_stop(stop), (value, 0.0),
                                     self.config.onset_learning)
             # The offsets are relative to the table: where it moved, they
             # move back by as much, or the expected onset would count the
             # learnt part twice (overshooting by the learning weight).
-            moved = self.table.nominal_onset_s(self._op, stop) - before
+            nominal = self.table.nominal_onset_s(self._op, stop)
+            moved = nominal - before
             shifted = [v - moved for v in hist]
             hist.clear()
             hist.extend(shifted)
-        hist.append(value - self.table.nominal_onset_s(self._op, stop))
+        hist.append(value - nominal)
         self._onset_offset[stop] = float(statistics.median(hist))   # = np.median, cheaper
 
     def _after_tell(self, st: _StopState, w: float) -> None:

@@ -337,7 +337,8 @@ class LookupTable:
         """
         stop_index = _stop_index(stop)
         y = np.asarray(y_converged, float).reshape(2)
-        if not np.all(np.isfinite(y)):
+        y0, y1 = float(y[0]), float(y[1])
+        if not (math.isfinite(y0) and math.isfinite(y1)):      # np.all(np.isfinite), cheaper
             raise ValueError(f"converged pattern {tuple(y)} is not finite")
         if not (math.isfinite(weight) and weight >= 0):
             raise ValueError("weight must be a finite number >= 0")
@@ -345,8 +346,8 @@ class LookupTable:
                    else _op_values(op))
         eta = min(max(self.learning_rate * weight, 0.0), 1.0)
         learnt, value = _k.learn_point(
-            self._values, self._original, *self._axes, u, p, T, stop_index, float(y[0]),
-            float(y[1]), eta, -1.0 if self.max_deviation_s is None else self.max_deviation_s)
+            self._values, self._original, *self._axes, u, p, T, stop_index, y0, y1, eta,
+            -1.0 if self.max_deviation_s is None else self.max_deviation_s)
         if learnt:
             self.n_learned += 1
         return value
