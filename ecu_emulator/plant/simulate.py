@@ -8,6 +8,7 @@ and carries the exact impact times and velocities.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -44,7 +45,9 @@ class Trace:
     lift_m: np.ndarray
     velocity_m_s: np.ndarray
     drive: np.ndarray            #: power-stage state (DriveState)
-    impacts: tuple[Impact, ...]
+    #: the stored impacts as rows (t [s], v before, v after [m/s], +1 pole / -1 seat);
+    #: :attr:`impacts` is built from it when first asked for
+    impact_table: np.ndarray
     n_impacts_total: int
     stroke_m: float
     pattern: DrivePattern
@@ -57,21 +60,35 @@ class Trace:
         """Switch-off edge of the main pulse [s]."""
         return self.pattern.t_inj_s
 
+    @cached_property
+    def impacts(self) -> tuple[Impact, ...]:
+        """The stored impacts in time order (built on first use: the ECU
+        only asks for the first one per stop, see :meth:`first_impact`)."""
+        return tuple(_impact(row) for row in self.impact_table.tolist())
+
     def impacts_at(self, stop: str) -> tuple[Impact, ...]:
         return tuple(im for im in self.impacts if im.stop == stop)
 
     def first_impact(self, stop: str) -> Impact | None:
         """First impact at ``stop`` in its phase (pole: opening, seat: after switch-off)."""
         t_min = 0.0 if stop == "pole" else self.t_off_s
-        for im in self.impacts:
-            if im.stop == stop and im.t_s >= t_min:
-                return im
+        if stop not in ("pole", "seat"):
+            return None
+        at_pole = stop == "pole"
+        for row in self.impact_table.tolist():
+            if (row[3] > 0) is at_pole and row[0] >= t_min:
+                return _impact(row)
         return None
 
     def bouncing_energy(self, stop: str, window: EnergyWindow | None = None) -> float:
         """Eq. 15 from the true lift, dimensionless (see energy.py)."""
         return bouncing_energy(self.t_s, self.lift_m, self.stroke_m, self.t_off_s, stop,
                                window or EnergyWindow())
+
+
+def _impact(row: list[float]) -> Impact:
+    """One row of ``Trace.impact_table`` as an :class:`Impact`."""
+    return Impact(row[0], row[1], row[2], "pole" if row[3] > 0 else "seat")
 
 
 def pack_parameters(params: InjectorParameters, op: OperatingPoint,
@@ -122,12 +139,10 @@ def _to_trace(out: np.ndarray, imp: np.ndarray, n_imp: int, n: int, sample_dt: f
     # copy instead of one strided copy per signal; the same numbers).
     cols = np.ascontiguousarray(out[:n].T)
     stored = min(n_imp, imp.shape[0])
-    impacts = tuple(Impact(t, v0, v1, "pole" if s > 0 else "seat")
-                    for t, v0, v1, s in imp[:stored].tolist())
     return Trace(
         t_s=np.arange(n) * sample_dt, u_coil_V=cols[k.OUT_U], i_coil_A=cols[k.OUT_I],
         flux_Wb=cols[k.OUT_PHI], lift_m=cols[k.OUT_X], velocity_m_s=cols[k.OUT_V],
-        drive=cols[k.OUT_DRIVE].astype(np.int8), impacts=impacts, n_impacts_total=int(n_imp),
+        drive=cols[k.OUT_DRIVE].astype(np.int8), impact_table=imp[:stored].copy(), n_impacts_total=int(n_imp),
         stroke_m=params.mechanics.stroke_m, pattern=pattern, operating_point=op,
         resistance_ohm=resistance, effects=effects)
 
