@@ -201,9 +201,12 @@ def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
     for e, (t, s) in enumerate(edges):
         edge_t[e, :len(t)], edge_s[e, :len(s)], n_edges[e] = t, s, len(t)
     n_samples = np.array([_n_samples(pat, sample_rate_hz) for pat in pats], dtype=np.int64)
-    out = np.zeros((n_ev, int(n_samples.max()), k.N_OUT))
-    imp = np.zeros((n_ev, k.MAX_IMPACTS, 4))
-    n_imp = np.zeros(n_ev, dtype=np.int64)
+    # Uninitialised on purpose: the kernel writes every sample row of an
+    # event, each event's impact count and its stored impacts, and only those
+    # are read (zero-filling ~150 kB per call cost more than a kernel step).
+    out = np.empty((n_ev, int(n_samples.max()), k.N_OUT))
+    imp = np.empty((n_ev, k.MAX_IMPACTS, 4))
+    n_imp = np.empty(n_ev, dtype=np.int64)
     k.simulate_batch_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
                             dt_free_s, dt_rest_s, out, imp, n_imp)
     return [_to_trace(out[e], imp[e], int(n_imp[e]), int(n_samples[e]), sample_dt, plist[e],
