@@ -68,6 +68,7 @@ import numpy as np
 from ..ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReason,
                          UnsafePatternError)
 from ..plant.energy import EnergyWindow
+from ..plant._numpy_exact import np_mean
 from ..plant.parameters import InjectorParameters, default_injector
 from .acquisition import SampledEvent
 from .dfp import DFPConfig, PatternBounds, SearchMode, same_array
@@ -588,7 +589,8 @@ class CylinderController:
         ev = self.autozero.apply(event)
         self.temperature.update(ev)
         t_est = self.temperature.estimate_C
-        u_meas = float(np.mean(ev.u_supply_V))
+        u_s = np.ascontiguousarray(ev.u_supply_V, dtype=float)
+        u_meas = float(np_mean(u_s, 0, u_s.size))       # = np.mean, compiled
         rec: Reconstruction | None
         try:
             rec = self.position.reconstruct(ev, self.temperature.resistance_ohm)
