@@ -67,9 +67,10 @@ import numpy as np
 from ..ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReason,
                          UnsafePatternError)
 from ..plant.energy import EnergyWindow
+from ..plant._numpy_exact import np_mean
 from ..plant.parameters import InjectorParameters, default_injector
 from .acquisition import SampledEvent
-from .dfp import DFPConfig, DFPState, PatternBounds, SearchMode, Vector
+from .dfp import DFPConfig, DFPState, PatternBounds, SearchMode, Vector, same_array
 from .strategies import STRATEGIES, Strategy, make_strategy
 from .lookup_table import LookupTable, Stop
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
@@ -590,7 +591,8 @@ class CylinderController:
         ev = self.autozero.apply(event)
         self.temperature.update(ev)
         t_est = self.temperature.estimate_C
-        u_meas = float(np.mean(ev.u_supply_V))
+        u_s = np.ascontiguousarray(ev.u_supply_V, dtype=float)
+        u_meas = float(np_mean(u_s, 0, u_s.size))       # = np.mean, compiled
         rec: Reconstruction | None
         try:
             rec = self.position.reconstruct(ev, self.temperature.resistance_ohm)
@@ -653,18 +655,20 @@ class CylinderController:
         # (they depend on the operating point: a cylinder's offset from the
         # nominal onset is not the same at 10 V and 13.5 V), so a return to
         # an operating point expects the onset seen there.
+        nominal = self.table.nominal_onset_s(self._op, stop)
         if self.config.onset_learning > 0:
-            before = self.table.nominal_onset_s(self._op, stop)
+            before = nominal
             self.table.onsets.learn(self._op, _table_stop(stop), (value, 0.0),
                                     self.config.onset_learning)
             # The offsets are relative to the table: where it moved, they
             # move back by as much, or the expected onset would count the
             # learnt part twice (overshooting by the learning weight).
-            moved = self.table.nominal_onset_s(self._op, stop) - before
+            nominal = self.table.nominal_onset_s(self._op, stop)
+            moved = nominal - before
             shifted = [v - moved for v in hist]
             hist.clear()
             hist.extend(shifted)
-        hist.append(value - self.table.nominal_onset_s(self._op, stop))
+        hist.append(value - nominal)
         self._onset_offset[stop] = float(statistics.median(hist))   # = np.median, cheaper
 
     def _after_tell(self, st: _StopState, w: float) -> None:
@@ -734,7 +738,7 @@ class CylinderController:
                 hi[i] = max(min(hi[i], best[i] + 0.5 * d), best[i] + 0.5 * min_gap[i])
             elif d < -min_gap[i]:
                 lo[i] = min(max(lo[i], best[i] + 0.5 * d), best[i] - 0.5 * min_gap[i])
-        if np.array_equal(lo, st.box_lo) and np.array_equal(hi, st.box_hi):
+        if same_array(lo, st.box_lo) and same_array(hi, st.box_hi):
             return
         st.box_lo, st.box_hi = lo, hi
         st.n_fences += 1

@@ -8,6 +8,7 @@ and carries the exact impact times and velocities.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -44,7 +45,9 @@ class Trace:
     lift_m: np.ndarray
     velocity_m_s: np.ndarray
     drive: np.ndarray            #: power-stage state (DriveState)
-    impacts: tuple[Impact, ...]
+    #: the stored impacts as rows (t [s], v before, v after [m/s], +1 pole / -1 seat);
+    #: :attr:`impacts` is built from it when first asked for
+    impact_table: np.ndarray
     n_impacts_total: int
     stroke_m: float
     pattern: DrivePattern
@@ -57,21 +60,35 @@ class Trace:
         """Switch-off edge of the main pulse [s]."""
         return self.pattern.t_inj_s
 
+    @cached_property
+    def impacts(self) -> tuple[Impact, ...]:
+        """The stored impacts in time order (built on first use: the ECU
+        only asks for the first one per stop, see :meth:`first_impact`)."""
+        return tuple(_impact(row) for row in self.impact_table.tolist())
+
     def impacts_at(self, stop: str) -> tuple[Impact, ...]:
         return tuple(im for im in self.impacts if im.stop == stop)
 
     def first_impact(self, stop: str) -> Impact | None:
         """First impact at ``stop`` in its phase (pole: opening, seat: after switch-off)."""
         t_min = 0.0 if stop == "pole" else self.t_off_s
-        for im in self.impacts:
-            if im.stop == stop and im.t_s >= t_min:
-                return im
+        if stop not in ("pole", "seat"):
+            return None
+        at_pole = stop == "pole"
+        for row in self.impact_table.tolist():
+            if (row[3] > 0) is at_pole and row[0] >= t_min:
+                return _impact(row)
         return None
 
     def bouncing_energy(self, stop: str, window: EnergyWindow | None = None) -> float:
         """Eq. 15 from the true lift, dimensionless (see energy.py)."""
         return bouncing_energy(self.t_s, self.lift_m, self.stroke_m, self.t_off_s, stop,
                                window or EnergyWindow())
+
+
+def _impact(row: list[float]) -> Impact:
+    """One row of ``Trace.impact_table`` as an :class:`Impact`."""
+    return Impact(row[0], row[1], row[2], "pole" if row[3] > 0 else "seat")
 
 
 def pack_parameters(params: InjectorParameters, op: OperatingPoint,
@@ -118,15 +135,14 @@ def _n_samples(pattern: DrivePattern, sample_rate_hz: float) -> int:
 def _to_trace(out: np.ndarray, imp: np.ndarray, n_imp: int, n: int, sample_dt: float,
               params: InjectorParameters, op: OperatingPoint, pattern: DrivePattern,
               effects: tuple[Effect, ...], resistance: float) -> Trace:
-    out = out[:n]
+    # One transposed copy: each column becomes a contiguous row of it (one
+    # copy instead of one strided copy per signal; the same numbers).
+    cols = np.ascontiguousarray(out[:n].T)
     stored = min(n_imp, imp.shape[0])
-    impacts = tuple(Impact(float(r[0]), float(r[1]), float(r[2]), "pole" if r[3] > 0 else "seat")
-                    for r in imp[:stored])
     return Trace(
-        t_s=np.arange(n) * sample_dt, u_coil_V=out[:, k.OUT_U].copy(),
-        i_coil_A=out[:, k.OUT_I].copy(), flux_Wb=out[:, k.OUT_PHI].copy(),
-        lift_m=out[:, k.OUT_X].copy(), velocity_m_s=out[:, k.OUT_V].copy(),
-        drive=out[:, k.OUT_DRIVE].astype(np.int8), impacts=impacts, n_impacts_total=int(n_imp),
+        t_s=np.arange(n) * sample_dt, u_coil_V=cols[k.OUT_U], i_coil_A=cols[k.OUT_I],
+        flux_Wb=cols[k.OUT_PHI], lift_m=cols[k.OUT_X], velocity_m_s=cols[k.OUT_V],
+        drive=cols[k.OUT_DRIVE].astype(np.int8), impact_table=imp[:stored].copy(), n_impacts_total=int(n_imp),
         stroke_m=params.mechanics.stroke_m, pattern=pattern, operating_point=op,
         resistance_ohm=resistance, effects=effects)
 
@@ -161,8 +177,12 @@ def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
     event. All events share the B-H curves of the first parameter set.
     """
     n_ev = len(ops)
-    plist = list(params) if isinstance(params, Sequence) else [params] * n_ev
-    pats = list(patterns) if isinstance(patterns, Sequence) else [patterns] * n_ev
+    # list/tuple answered before the abstract-class check, which costs
+    # microseconds (isinstance inline, so that the types narrow).
+    plist = (list(params) if isinstance(params, (list, tuple)) or isinstance(params, Sequence)
+             else [params] * n_ev)
+    pats = (list(patterns) if isinstance(patterns, (list, tuple)) or isinstance(patterns, Sequence)
+            else [patterns] * n_ev)
     if len(plist) != n_ev or len(pats) != n_ev:
         raise ValueError("params and patterns must be one value or one per operating point")
     effects = tuple(effects)
@@ -179,9 +199,12 @@ def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
     for e, (t, s) in enumerate(edges):
         edge_t[e, :len(t)], edge_s[e, :len(s)], n_edges[e] = t, s, len(t)
     n_samples = np.array([_n_samples(pat, sample_rate_hz) for pat in pats], dtype=np.int64)
-    out = np.zeros((n_ev, int(n_samples.max()), k.N_OUT))
-    imp = np.zeros((n_ev, k.MAX_IMPACTS, 4))
-    n_imp = np.zeros(n_ev, dtype=np.int64)
+    # Uninitialised on purpose: the kernel writes every sample row of an
+    # event, each event's impact count and its stored impacts, and only those
+    # are read (zero-filling ~150 kB per call cost more than a kernel step).
+    out = np.empty((n_ev, int(n_samples.max()), k.N_OUT))
+    imp = np.empty((n_ev, k.MAX_IMPACTS, 4))
+    n_imp = np.empty(n_ev, dtype=np.int64)
     k.simulate_batch_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
                             dt_free_s, dt_rest_s, out, imp, n_imp)
     return [_to_trace(out[e], imp[e], int(n_imp[e]), int(n_samples[e]), sample_dt, plist[e],
