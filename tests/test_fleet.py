@@ -152,7 +152,10 @@ def test_ctrl_c_writes_what_is_done_marked_incomplete(tmp_path):
     have finished on the CLI's own LocalCluster: fleet.json is written with
     the injectors done so far, ``complete: false``, exit 130."""
     from distributed import get_client
-    n = 40
+    # Many more injectors than can finish between the second one and the
+    # interrupt (a quiet machine runs a --quick injector in well under a
+    # second): the interrupt must find the run still going.
+    n = 400
 
     def ctrl_c_after_two():
         def two_done():

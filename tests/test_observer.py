@@ -116,8 +116,8 @@ def test_observer_needs_no_lift_or_flux(traces):
     reconstruction does follow the true lift."""
     tr = traces["braked"]
     nan = np.full(tr.t_s.shape, np.nan)
-    blind = dataclasses.replace(tr, lift_m=nan, flux_Wb=nan, velocity_m_s=nan, impacts=(),
-                                n_impacts_total=0)
+    blind = dataclasses.replace(tr, lift_m=nan, flux_Wb=nan, velocity_m_s=nan,
+                                impact_table=tr.impact_table[:0], n_impacts_total=0)
     rec_true = PositionObserver().reconstruct(
         Acquisition(1, AcquisitionConfig(noise=False), seed=0).sample_event(0, tr), 5.3)
     rec_blind = PositionObserver().reconstruct(
