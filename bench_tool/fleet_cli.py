@@ -40,28 +40,12 @@ import json
 import sys
 from pathlib import Path
 
+from .argtypes import int_at_least
+
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_NO_SCHEDULER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 WORST_SHOWN = 5
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return value
+_positive_int = int_at_least(1)
+_non_negative_int = int_at_least(0)
 
 
 def add_fleet_subcommand(subparsers) -> None:

@@ -23,6 +23,8 @@ import math
 import sys
 from pathlib import Path
 
+from .argtypes import int_at_least
+
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
@@ -45,14 +47,8 @@ def _non_negative(text: str) -> float:
     return value
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return value
+_positive_int = int_at_least(1)
+
 
 
 def add_identify_subcommands(subparsers) -> None:
