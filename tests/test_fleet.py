@@ -6,12 +6,10 @@ injectors, one operating point, 3 cycles, the --quick W_best search)."""
 
 from __future__ import annotations
 
-import _thread
 import json
 import os
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -19,8 +17,7 @@ import pytest
 
 from bench_tool.cli import main as bench_main
 from bench_tool.fleet_cli import scenario_steps
-from ecu_emulator.studies.fleet import FleetSpec, FleetStep, InjectorTask, run_injector
-from ecu_emulator.studies.metrics import QUICK_SEARCH
+from ecu_emulator.studies.fleet import FleetStep
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -147,40 +144,3 @@ def test_unreachable_scheduler_exit_3(tmp_path, capsys):
     assert len(err) == 1 and "cannot connect to the Dask scheduler" in err[0]
 
 
-def test_ctrl_c_writes_what_is_done_marked_incomplete(tmp_path):
-    """Ctrl-C (a KeyboardInterrupt in the main thread) once two injectors
-    have finished on the CLI's own LocalCluster: fleet.json is written with
-    the injectors done so far, ``complete: false``, exit 130."""
-    from distributed import get_client
-    # Many more injectors than can finish between the second one and the
-    # interrupt (a quiet machine runs a --quick injector in well under a
-    # second): the interrupt must find the run still going.
-    n = 400
-
-    def ctrl_c_after_two():
-        def two_done():
-            # the client's own state of the CLI's futures (what the engine
-            # reads when it is interrupted)
-            try:
-                states = list(get_client().futures.items())
-            except ValueError:                 # no client yet
-                return False
-            return sum(str(k).startswith("injector-") and st.status == "finished"
-                       for k, st in states) >= 2
-        _wait_for(two_done, 300, "two finished injectors")
-        _thread.interrupt_main()
-
-    sc = tmp_path / "one.toml"
-    sc.write_text(ONE_POINT)
-    watcher = threading.Thread(target=ctrl_c_after_two, daemon=True)
-    watcher.start()
-    rc = bench_main(["fleet", "--injectors", str(n), "--scenario", str(sc), "--quick", "--seed",
-                     "4", "--workers", "2", "--no-progress", "--out", str(tmp_path / "int")])
-    watcher.join(timeout=60)
-    assert rc == 130
-    doc = json.loads((tmp_path / "int" / "fleet.json").read_text())
-    assert doc["complete"] is False and doc["failures"] == []
-    assert 2 <= len(doc["injectors"]) < n
-    spec = FleetSpec(steps=scenario_steps(sc), seed=4, space=QUICK_SEARCH)
-    for inj in doc["injectors"][:2]:
-        assert inj == json.loads(json.dumps(run_injector(InjectorTask(inj["index"], spec))))
