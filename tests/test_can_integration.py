@@ -188,9 +188,7 @@ def bench(request):
         client.clear_manual_pattern()
         client.set_mode("closed_loop_2d")
         client.clear_faults()
-    # every transport: even a fresh emulator's supply reinitialisation may land
-    # after a test's own request (seen: test_requested_reinit...[virtual])
-    _settle_with_bench_reinit(client)
+        _settle_with_bench_reinit(client)
     yield client
     client.close()
     bus.shutdown()
