@@ -36,8 +36,8 @@ from .controller.channel import (BaseTable, ChannelConfig, CylinderController, S
 from .controller.supervisor import Decision, FuzzySupervisor, SupervisorConfig, SupervisorInput
 from .ecu_types import (ControlMode, CycleReport, CylinderReport, EcuStatus,
                         OperatingPointCommand, PulsePatternUs, ReinitReason)
-from .plant import (BrakePulse, DrivePattern, Effect, InjectorParameters, OperatingPoint, Trace,
-                    default_injector, simulate_batch)
+from .plant import (BrakePulse, DrivePattern, Effect, Impact, InjectorParameters, OperatingPoint,
+                    Trace, default_injector, simulate_batch)
 
 __all__ = ["Ecu", "EcuConfig", "ScatterSpec", "ThermalModel", "OPERATING_RANGES"]
 
@@ -506,7 +506,7 @@ class Ecu:
             coil_temp_est_C=float(t_est),
             impact_velocity_open_m_s=abs(fo.v_before_m_s) if fo is not None else 0.0,
             impact_velocity_close_m_s=abs(fc.v_before_m_s) if fc is not None else 0.0,
-            rebound_open_m=_rebound(tr, "pole"), rebound_close_m=_rebound(tr, "seat"),
+            rebound_open_m=_rebound(tr, "pole", fo), rebound_close_m=_rebound(tr, "seat", fc),
             coil_temp_true_C=float(tr.operating_point.coil_temp_C))
 
 
@@ -528,11 +528,10 @@ def _reason(name: str) -> ReinitReason:
         return ReinitReason.FAULT
 
 
-def _rebound(tr: Trace, stop: str) -> float:
-    """Largest excursion [m] away from ``stop`` after its first impact in
-    that phase (pole: until switch-off; seat: until the end of the record);
-    0 without an impact (a soft landing that sticks)."""
-    im = tr.first_impact(stop)
+def _rebound(tr: Trace, stop: str, im: Impact | None) -> float:
+    """Largest excursion [m] away from ``stop`` after its first impact
+    ``im`` in that phase (pole: until switch-off; seat: until the end of the
+    record); 0 without an impact (a soft landing that sticks)."""
     if im is None:
         return 0.0
     # The samples after the impact (and before switch-off) as an index range:
@@ -540,5 +539,7 @@ def _rebound(tr: Trace, stop: str) -> float:
     a = int(np.searchsorted(tr.t_s, im.t_s, side="right"))
     if stop == "pole":
         b = int(np.searchsorted(tr.t_s, tr.t_off_s, side="left"))
-        return float(np.max(tr.stroke_m - tr.lift_m[a:b])) if b > a else 0.0
-    return float(np.max(tr.lift_m[a:])) if a < tr.t_s.size else 0.0
+        # stroke - min(lift) is max(stroke - lift) exactly (rounding is
+        # monotone), without the temporary array.
+        return float(tr.stroke_m - tr.lift_m[a:b].min()) if b > a else 0.0
+    return float(tr.lift_m[a:].max()) if a < tr.t_s.size else 0.0

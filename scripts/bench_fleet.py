@@ -13,7 +13,8 @@ is loaded before the clock starts), and reports:
 * ``identical``: the per-injector results on 1 and on 2 workers are equal;
 * ``speedup``: wall time on 1 worker / on 2 workers;
 * ``ms_per_cylinder_cycle``: ``Ecu.step()`` of the default four-cylinder
-  ECU timed in this process, per cylinder and engine cycle;
+  ECU timed in this process, per cylinder and engine cycle (the
+  measurement of ``scripts/bench_step.py``);
 * ``cost``: per injector and per injector x operating point [core-s], and
   the share of the W_best search in it (one injector timed in this process);
 * ``estimate_10k_x_10_in_1h``: the worker cores needed for 10,000 injectors
@@ -34,12 +35,15 @@ import sys
 import time
 from pathlib import Path
 
-from ecu_emulator.ecu import Ecu, warm_up
+from ecu_emulator.ecu import warm_up
 from ecu_emulator.ecu_types import PulsePatternUs
 from ecu_emulator.studies.engine import EngineConfig, engine_name, open_client, run_study
 from ecu_emulator.studies.fleet import (FleetSpec, InjectorTask, run_schedule, default_steps,
                                         injector_ecu, run_injector)
 from ecu_emulator.studies.metrics import best_achievable
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_step import measure  # noqa: E402  (scripts/bench_step.py)
 
 POINTS_TARGET, INJECTORS_TARGET, HOUR_S = 10, 10_000, 3600.0
 
@@ -49,15 +53,11 @@ def _warm(_: int = 0) -> float:
     return warm_up()
 
 
-def time_step(cycles: int = 40) -> float:
-    """ms per cylinder-cycle of ``Ecu.step()`` (default ECU, after 5 warm-up cycles)."""
-    ecu = Ecu()
-    for _ in range(5):
-        ecu.step()
-    t0 = time.perf_counter()
-    for _ in range(cycles):
-        ecu.step()
-    return (time.perf_counter() - t0) / cycles / ecu.n_cylinders * 1e3
+def time_step() -> float:
+    """ms per cylinder-cycle of ``Ecu.step()``: ``scripts/bench_step.py``'s
+    measurement (the default ECU, 50 warm-up cycles, median over 3 x 200
+    cycles), so that both benchmarks report one number."""
+    return measure(cycles=200, warmup=50, repeats=3, seed=0)["ms_per_cylinder_cycle"]["median"]
 
 
 def time_parts(spec: FleetSpec) -> dict:

@@ -171,3 +171,18 @@ def test_auto_zero_removes_channel_offsets(traces):
     assert az.offset_i_A == pytest.approx(acq.coil_current[0].offset, abs=1e-4)
     assert az.offset_u_V == pytest.approx(acq.coil_voltage[0].offset, abs=1e-3)
     assert ev.i_coil_zero_A.size == 0
+
+
+def test_the_two_term_solve_is_numpys_solve_and_refuses_a_singular_system():
+    """The drift correction's 2x2 solve (LAPACK directly) gives
+    ``np.linalg.solve``'s numbers bit for bit, and a singular system raises
+    LinAlgError, which ``CylinderController.measure`` counts as a missing
+    measurement."""
+    from ecu_emulator.controller.observer import _solve_2x2
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        a = rng.normal(size=4) * 10.0 ** rng.uniform(-8, 2, size=4)
+        e = rng.normal(size=2) * 1e-6
+        assert _solve_2x2(a, e[0], e[1]) == tuple(np.linalg.solve(a.reshape(2, 2), e))
+    with pytest.raises(np.linalg.LinAlgError):
+        _solve_2x2(np.array([1.0, 2.0, 2.0, 4.0]), 1.0, 1.0)

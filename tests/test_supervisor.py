@@ -212,3 +212,15 @@ def test_decision_is_immutable():
     assert isinstance(d, Decision)
     with pytest.raises(AttributeError):
         d.reinit = False
+
+
+@pytest.mark.parametrize("speeds", [(None, None), (3000.0, None), (None, 2500.0), (3000.0, 2500.0)])
+def test_the_written_out_deltas_are_the_generic_ones(speeds):
+    """``FuzzySupervisor._deltas`` (the per-cycle fast path) gives every
+    variable's change in ``Variable`` order, as ``_delta`` does one by one."""
+    from ecu_emulator.controller.supervisor import SupervisorInput, Variable
+    x = SupervisorInput(13.1, 7.9, 330.0, speeds[0])
+    ref = SupervisorInput(12.0, 8.2, 301.5, speeds[1])
+    got = FuzzySupervisor._deltas(x, ref)
+    assert list(got) == list(Variable)
+    assert got == {v: FuzzySupervisor._delta(x, ref, v) for v in Variable}

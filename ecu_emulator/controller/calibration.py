@@ -222,11 +222,33 @@ def evaluate_candidates(ensemble: list[InjectorParameters], op: OperatingPoint,
             pats.append(pattern.with_brakes(None, None, tp, b) if ok else pattern)
         params_list += [p] * n
         ops += [mop] * n
-    traces = simulate_batch(params_list, ops, pats, effects=tuple(effects))
-    w = np.array([tr.bouncing_energy("pole") if k % n < n_o else tr.bouncing_energy("seat")
-                  for k, tr in enumerate(traces)]).reshape(len(m_params), n)
+    stops = ["pole" if k % n < n_o else "seat" for k in range(len(pats))]
+    w = _energies(params_list, ops, pats, stops, tuple(effects)).reshape(len(m_params), n)
     w = m_w @ w
     return w[:n_o], w[n_o:]
+
+
+#: Events simulated per ``simulate_batch`` call in :func:`_energies`: a
+#: search asks for thousands of events (each a 40 kB trace at 100 kHz); in
+#: chunks of this size the traces stay in the cache and are freed at once,
+#: instead of some 100 MB allocated, page-faulted in and written per call
+#: (which also made two worker processes on one machine slow each other).
+ENERGY_CHUNK = 32
+
+
+def _energies(params_list: list[InjectorParameters], ops: list[OperatingPoint],
+              pats: list[DrivePattern], stops: list[str], effects: tuple[Effect, ...]
+              ) -> np.ndarray:
+    """Eq. 15 energy at ``stops[k]`` of each event k, simulated in chunks
+    of :data:`ENERGY_CHUNK` (each event is independent: the same numbers as
+    one batch)."""
+    w = np.empty(len(pats))
+    for a in range(0, len(pats), ENERGY_CHUNK):
+        b = a + ENERGY_CHUNK
+        traces = simulate_batch(params_list[a:b], ops[a:b], pats[a:b], effects=effects)
+        for k, tr in enumerate(traces, start=a):
+            w[k] = tr.bouncing_energy(stops[k])
+    return w
 
 
 def _grid_max_filter(cand: np.ndarray, w: np.ndarray, radius_s: float) -> np.ndarray:

@@ -65,6 +65,7 @@ from types import EllipsisType
 from typing import cast
 
 import numpy as np
+from scipy.linalg import lapack
 
 from ..plant._numpy_exact import np_mean
 from ..plant.energy import EnergyWindow, bouncing_energy
@@ -426,6 +427,18 @@ class Reconstruction:
 _DRIFT_CODES = {"charge": _k.DRIFT_CHARGE, "time": _k.DRIFT_TIME, "two-term": _k.DRIFT_TWO_TERM}
 
 
+def _solve_2x2(a: np.ndarray, e0: float, e1: float) -> tuple[float, float]:
+    """``np.linalg.solve(a.reshape(2, 2), [e0, e1])`` through LAPACK's dgesv
+    directly (the same routine and numbers; numpy's wrapper cost 9 us a
+    call, a tenth of the whole reconstruction, scipy's 0.7 us). Raises
+    ``numpy.linalg.LinAlgError`` when the system is singular, as ``solve``
+    does."""
+    _, _, x, info = lapack.dgesv(a.reshape(2, 2), np.array([e0, e1]))
+    if info != 0:
+        raise np.linalg.LinAlgError("two-term drift system is singular")
+    return float(x[0]), float(x[1])
+
+
 class PositionObserver:
     """Needle position from coil voltage and current (see the module docstring).
 
@@ -469,7 +482,7 @@ class PositionObserver:
             # Two error terms through the two anchors: a scale error of the
             # flux (gain of the voltage channel) and a charge-proportional
             # one (resistance error). Offsets are gone with the auto-zero.
-            c0, c1 = np.linalg.solve(system.reshape(2, 2), anchors_e[1:3])
+            c0, c1 = _solve_2x2(system, float(anchors_e[1]), float(anchors_e[2]))
         phi, x, observable = _k.reconstruct_lift(
             event.t_s, phi_raw, q, i_f, cuts, *args, c.i_min_A, self._drift_code, c.smoothing,
             n_a, anchors_t, anchors_w, anchors_e, two_term, float(c0), float(c1))

@@ -351,7 +351,7 @@ class FuzzySupervisor:
             ch.cycles = 0
             return self._record(channel, True, "startup", 1.0, "none", x, x, (0.0, 0.0, 1.0), t_s)
         ref = ch.reference
-        deltas = {v: self._delta(x, ref, v) for v in Variable}
+        deltas = self._deltas(x, ref)
         degree, dominant, strengths = self.evaluate(deltas)
         ch.cycles += 1
         if degree > self._cfg.threshold:
@@ -423,6 +423,17 @@ class FuzzySupervisor:
     def _delta(x: SupervisorInput, ref: SupervisorInput, v: Variable) -> float | None:
         a, b = x.value(v), ref.value(v)
         return None if (a is None or b is None) else a - b
+
+    @staticmethod
+    def _deltas(x: SupervisorInput, ref: SupervisorInput) -> dict[Variable, float | None]:
+        """``{v: _delta(x, ref, v) for v in Variable}``, in that order, written
+        out (it runs per cylinder and cycle; the generic form costs more
+        than the inference)."""
+        n, n_ref = x.engine_speed_rpm, ref.engine_speed_rpm
+        return {Variable.SUPPLY_VOLTAGE: x.u_supply_V - ref.u_supply_V,
+                Variable.GAS_PRESSURE: x.p_gas_bar - ref.p_gas_bar,
+                Variable.COIL_TEMPERATURE: x.coil_temp_K - ref.coil_temp_K,
+                Variable.ENGINE_SPEED: None if n is None or n_ref is None else n - n_ref}
 
     def _record(self, channel: int, reinit: bool, reason: str, degree: float, dominant: str,
                 x: SupervisorInput, ref: SupervisorInput,

@@ -1,0 +1,32 @@
+"""The benchmark scripts run and write what their docstrings promise
+(short runs: their numbers are not checked here, tests never assert times)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_bench_step_writes_its_table_and_json(tmp_path):
+    out = tmp_path / "step.json"
+    run = subprocess.run([sys.executable, str(REPO / "scripts" / "bench_step.py"), "--cycles", "3",
+                          "--warmup", "1", "--repeats", "1", "--threads", "1", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert run.returncode == 0, run.stderr
+    assert "per cylinder-cycle" in run.stdout
+    res = json.loads(out.read_text())
+    assert res["n_cylinders"] == 4 and res["cycles"] == 3 and res["numba_threads"] == 1
+    per_cycle = res["ms_per_cycle"]["median"]
+    assert per_cycle > 0 and res["plant_ms_per_cycle"]["median"] < per_cycle
+    assert abs(res["ms_per_cylinder_cycle"]["median"] * 4 - per_cycle) <= 1e-9 * per_cycle
+    assert res["meets_target"] is (res["ms_per_cylinder_cycle"]["median"] <= 0.6)
+
+
+def test_bench_step_refuses_bad_counts():
+    run = subprocess.run([sys.executable, str(REPO / "scripts" / "bench_step.py"), "--cycles", "0"],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert run.returncode == 2 and "must be >= 1" in run.stderr
