@@ -92,6 +92,28 @@ def test_workers_run_one_numba_thread(client):
     assert [o.value for o in res.outcomes] == [1, 1, 1, 1]
 
 
+def thread_pools(_: int) -> tuple[int, int, int]:
+    """(numba's configured threads, numba's threads for this task, the
+    largest BLAS/OpenMP pool) as a task sees them."""
+    import numba
+    from threadpoolctl import threadpool_info
+    return (int(numba.config.NUMBA_NUM_THREADS), int(numba.get_num_threads()),
+            max(d["num_threads"] for d in threadpool_info()))
+
+
+def test_a_task_runs_on_one_core_on_workers_that_were_given_two_threads():
+    """A cluster whose workers start with two numba and BLAS threads (as
+    under a main script that imports numba, or a cluster started by someone
+    else): each task still runs single-threaded."""
+    from distributed import Client, LocalCluster
+    two = {"NUMBA_NUM_THREADS": "2", "OMP_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "2"}
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, env=two, silence_logs=50) as cluster, \
+            Client(cluster) as c:
+        res = run_study(thread_pools, [0, 1], client=c, config=EngineConfig(progress=False))
+    assert [o.value for o in res.outcomes] == [(2, 1, 1), (2, 1, 1)]
+
+
 def test_a_killed_worker_changes_nothing(client, tmp_path: Path):
     gate = str(tmp_path / "gate")
     tasks = [(5, i, gate) for i in range(6)]

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Iterable, Sequence
 
+import numba
 import numpy as np
 
 from . import _kernel as k
@@ -23,8 +24,10 @@ SAMPLE_RATE_HZ = 100e3      #: acquisition rate of the paper's FPGA board (secti
 DT_FREE_S = 5e-6            #: RK4 step while the needle moves (accuracy: see tests/test_plant_accuracy.py)
 DT_REST_S = 5e-6            #: RK4 step while it rests at a stop (only the smooth flux equation)
 #: Batches of at most this many events run on the calling thread (an ECU
-#: cycle of 1-8 cylinders); larger ones on numba's thread pool. Each event
-#: is independent, so both give the same numbers.
+#: cycle of 1-8 cylinders), and so does every batch when numba has one
+#: thread (a study's worker: numba's pool of one thread computed beside a
+#: calling thread that kept a core busy too); larger ones on numba's thread
+#: pool. Each event is independent, so both give the same numbers.
 SERIAL_BATCH_MAX = 8
 
 
@@ -210,7 +213,8 @@ def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
     out = np.empty((n_ev, int(n_samples.max()), k.N_OUT))
     imp = np.empty((n_ev, k.MAX_IMPACTS, 4))
     n_imp = np.empty(n_ev, dtype=np.int64)
-    kernel = (k.simulate_batch_kernel_serial if n_ev <= SERIAL_BATCH_MAX
+    kernel = (k.simulate_batch_kernel_serial
+              if n_ev <= SERIAL_BATCH_MAX or numba.get_num_threads() == 1
               else k.simulate_batch_kernel)
     kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt, dt_free_s, dt_rest_s,
            out, imp, n_imp)

@@ -15,10 +15,12 @@ Specification:
   after the other (the serial reference path, no Dask); otherwise on a
   ``dask.distributed`` cluster: a ``LocalCluster`` started here (processes,
   one thread each, scheduler and workers bound to 127.0.0.1, no dashboard,
-  ``NUMBA_NUM_THREADS=1`` in every worker so ``W`` workers use ``W`` cores),
-  or a running scheduler given by address (``tcp://host:8786``, a cluster
-  started with ``dask scheduler`` / ``dask worker`` or any deployment Dask
-  supports).
+  no statistical profiler), or a running scheduler given by address
+  (``tcp://host:8786``, a cluster started with ``dask scheduler`` /
+  ``dask worker`` or any deployment Dask supports). On a cluster every task
+  runs on one core: numba's and the BLAS libraries' thread pools are
+  limited to one thread around the call (:func:`_on_one_core`), so ``W``
+  single-threaded workers use ``W`` cores.
 * Faults: a worker lost mid-run (killed, crashed) -> the scheduler runs its
   tasks on the remaining workers (``distributed.scheduler.allowed-failures``,
   3 by default: a task whose workers die more often than that fails with
@@ -48,9 +50,18 @@ __all__ = ["EngineConfig", "EngineError", "StudyResult", "TaskOutcome", "engine_
 
 #: Environment of every worker the engine starts: one numba thread, so that
 #: W single-threaded workers share W cores instead of each spawning its own
-#: pool (the plant's batch kernel is a numba prange).
+#: pool (the plant's batch kernel is a numba prange). It takes effect only
+#: where the main script imports neither numba nor numpy (see
+#: :func:`_on_one_core`, which makes sure of it for every task).
 WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "OPENBLAS_NUM_THREADS": "1"}
+
+#: Dask configuration of the local workers: no statistical profiler (it
+#: samples the task thread's stack every 10 ms in a thread of its own,
+#: under the GIL). Given to the Nanny as configuration, not as an
+#: environment variable: the Nanny hands its own configuration to the
+#: worker after the environment and would override it.
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 
 class EngineError(RuntimeError):
@@ -168,6 +179,7 @@ def open_client(config: EngineConfig) -> Iterator[Any]:
     cluster = LocalCluster(n_workers=config.n_local_workers(), threads_per_worker=1,
                            processes=True, host="127.0.0.1", dashboard_address=None,
                            worker_dashboard_address=None, env=dict(WORKER_ENV),
+                           config=WORKER_CONFIG,
                            silence_logs=logging.ERROR,
                            # No dashboard; the scheduler's small HTTP server
                            # (health, metrics) on a free port of 127.0.0.1
@@ -253,6 +265,22 @@ def _outcome(i: int, fut) -> TaskOutcome:
     return TaskOutcome(i, error=_error_text(exc) if exc else f"task {fut.status}")
 
 
+def _on_one_core(fn: Callable[[Any], Any], arg: Any) -> Any:
+    """``fn(arg)`` with numba's and the BLAS libraries' thread pools limited
+    to one thread (a worker's task). The environment (:data:`WORKER_ENV`)
+    cannot promise it: a worker started by ``spawn`` first re-imports the
+    parent's main script, and one that imports numpy or numba loads them
+    before the Nanny sets the environment (measured: two numba threads per
+    worker under ``scripts/bench_fleet.py``, so two workers ran four busy
+    threads on two cores), and a cluster someone else started has whatever
+    its workers were given."""
+    import numba
+    from threadpoolctl import threadpool_limits
+    numba.set_num_threads(1)          # this thread's parallel regions (thread-local)
+    with threadpool_limits(limits=1):
+        return fn(arg)
+
+
 def _run_dask(fn, tasks, name, progress, client, on_outcome) -> StudyResult:
     from distributed import as_completed
     n_workers = len(client.scheduler_info().get("workers", {}))
@@ -260,7 +288,8 @@ def _run_dask(fn, tasks, name, progress, client, on_outcome) -> StudyResult:
                                          f"{client.scheduler.address})")
     keys = [f"{name}-{i}" for i in range(len(tasks))]
     index = {k: i for i, k in enumerate(keys)}
-    futures = [client.submit(fn, arg, key=k, pure=False) for k, arg in zip(keys, tasks)]
+    futures = [client.submit(_on_one_core, fn, arg, key=k, pure=False)
+               for k, arg in zip(keys, tasks)]
     with _progress(progress, len(tasks), name) as advance:
         try:
             for fut in as_completed(futures):
