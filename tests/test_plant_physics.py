@@ -160,21 +160,6 @@ def test_batch_equals_single_events():
         assert single.impacts == tr.impacts
 
 
-def test_a_batch_on_the_thread_pool_equals_the_same_events_on_one_thread():
-    """Above SERIAL_BATCH_MAX events the batch runs on numba's thread pool,
-    up to it on the calling thread: the same numbers either way."""
-    from ecu_emulator.plant import simulate as sim
-    n = sim.SERIAL_BATCH_MAX + 4
-    ops = [OperatingPoint(10.0 + 0.5 * k, 8.0, 20.0 + 5 * k) for k in range(n)]
-    pats = [DrivePattern().with_brakes(1.0e-3 + 2e-5 * k, 0.2e-3, 0.5e-3, 0.3e-3) for k in range(n)]
-    pooled = sim.simulate_batch(PARAMS, ops, pats)
-    serial = (sim.simulate_batch(PARAMS, ops[:sim.SERIAL_BATCH_MAX], pats[:sim.SERIAL_BATCH_MAX]) +
-              sim.simulate_batch(PARAMS, ops[sim.SERIAL_BATCH_MAX:], pats[sim.SERIAL_BATCH_MAX:]))
-    for a, b in zip(pooled, serial):
-        assert np.array_equal(a.i_coil_A, b.i_coil_A) and np.array_equal(a.lift_m, b.lift_m)
-        assert np.array_equal(a.impact_table, b.impact_table)
-
-
 @settings(max_examples=40, deadline=None)
 @given(u=st.floats(6.0, 16.0), p=st.floats(0.0, 12.0), temp=st.floats(-40.0, 140.0),
        t_p_o=st.floats(0.0, 2.5e-3), t_b_o=st.floats(0.0, 0.8e-3),

@@ -462,16 +462,3 @@ def simulate_batch_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, samp
         n_impacts[e] = simulate_kernel(P[e], bh, b_max, edge_t[e], edge_s[e], n_edges[e],
                                        n_samples[e], sample_dt, dt_free, dt_rest, out[e],
                                        impacts[e])
-
-
-@njit(cache=True)
-def simulate_batch_kernel_serial(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
-                                 dt_free, dt_rest, out, impacts, n_impacts):
-    """``simulate_batch_kernel`` on the calling thread, for a few events (an
-    ECU's cycle): waking the thread pool for four events costs more than it
-    saves, and its spinning workers slow the controller's Python that runs
-    next (measured: 2.33 against 2.49 ms per four-cylinder cycle)."""
-    for e in range(P.shape[0]):
-        n_impacts[e] = simulate_kernel(P[e], bh, b_max, edge_t[e], edge_s[e], n_edges[e],
-                                       n_samples[e], sample_dt, dt_free, dt_rest, out[e],
-                                       impacts[e])

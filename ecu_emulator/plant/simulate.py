@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Iterable, Sequence
 
-import numba
 import numpy as np
 
 from . import _kernel as k
@@ -23,12 +22,6 @@ from .parameters import InjectorParameters, OperatingPoint
 SAMPLE_RATE_HZ = 100e3      #: acquisition rate of the paper's FPGA board (section 6)
 DT_FREE_S = 5e-6            #: RK4 step while the needle moves (accuracy: see tests/test_plant_accuracy.py)
 DT_REST_S = 5e-6            #: RK4 step while it rests at a stop (only the smooth flux equation)
-#: Batches of at most this many events run on the calling thread (an ECU
-#: cycle of 1-8 cylinders), and so does every batch when numba has one
-#: thread (a study's worker: numba's pool of one thread computed beside a
-#: calling thread that kept a core busy too); larger ones on numba's thread
-#: pool. Each event is independent, so both give the same numbers.
-SERIAL_BATCH_MAX = 8
 
 
 @dataclass(frozen=True)
@@ -178,8 +171,7 @@ def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
                    ops: Sequence[OperatingPoint], patterns: DrivePattern | Sequence[DrivePattern],
                    effects: Iterable[Effect] = (), sample_rate_hz: float = SAMPLE_RATE_HZ,
                    dt_free_s: float = DT_FREE_S, dt_rest_s: float = DT_REST_S) -> list[Trace]:
-    """Simulate many events on all cores (up to :data:`SERIAL_BATCH_MAX` on
-    the calling thread); one ``Trace`` per operating point.
+    """Simulate many events on all cores; one ``Trace`` per operating point.
 
     ``params`` and ``patterns`` are either one value for all events or one per
     event. All events share the B-H curves of the first parameter set.
@@ -213,10 +205,7 @@ def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
     out = np.empty((n_ev, int(n_samples.max()), k.N_OUT))
     imp = np.empty((n_ev, k.MAX_IMPACTS, 4))
     n_imp = np.empty(n_ev, dtype=np.int64)
-    kernel = (k.simulate_batch_kernel_serial
-              if n_ev <= SERIAL_BATCH_MAX or numba.get_num_threads() == 1
-              else k.simulate_batch_kernel)
-    kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt, dt_free_s, dt_rest_s,
-           out, imp, n_imp)
+    k.simulate_batch_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
+                            dt_free_s, dt_rest_s, out, imp, n_imp)
     return [_to_trace(out[e], imp[e], int(n_imp[e]), int(n_samples[e]), sample_dt, plist[e],
                       ops[e], pats[e], effects, P[e, k.P_R_COIL]) for e in range(n_ev)]
