@@ -308,16 +308,32 @@ def test_operating_point_change_reinitialises_and_energies_fall(bench):
     assert statistics.median(reductions) >= 10, reductions
 
 
-def _until_no_bench_request(reports) -> None:
-    """Consume ``reports`` (within WAIT_S) until a complete cycle in which no stop
-    reports bench_request as its last reinitialisation reason."""
+def _until_every_stop_shows(reports, reason: str) -> None:
+    """Consume ``reports`` (within WAIT_S) until every stop of every cylinder has
+    shown ``reason`` as its last reinitialisation reason, each in its own cycle
+    (the reinitialisations of one change need not land in one cycle)."""
+    missing = {(c, stop) for c in (1, 2, 3, 4) for stop in ("open", "close")}
     deadline = time.monotonic() + WAIT_S
     for cycle in reports:
-        if len(cycle.cylinders) == 4 and all(
-                "bench_request" not in (r.reinit_reason_open, r.reinit_reason_close)
-                for r in cycle.cylinders):
+        missing -= {(r.cylinder, stop) for r in cycle.cylinders for stop in ("open", "close")
+                    if getattr(r, f"reinit_reason_{stop}") == reason}
+        if not missing:
             return
-        assert time.monotonic() < deadline, f"still a bench_request reason: {cycle}"
+        assert time.monotonic() < deadline, f"no {reason} reason yet at {sorted(missing)}"
+
+
+def _until_searched(reports, cylinder: int, *stops: str) -> None:
+    """Consume ``reports`` (within WAIT_S) until ``cylinder``'s optimisers of
+    ``stops`` have moved on since their last restart (a line minimisation done,
+    or converged), so that a restart afterwards is seen (iteration 0, searching
+    again) and a missing one is not mistaken for it."""
+    deadline = time.monotonic() + WAIT_S
+    for cycle in reports:
+        r = cycle.cylinder(cylinder)
+        if r is not None and all(getattr(r, f"iter_{stop}") >= 1
+                                 or getattr(r, f"state_{stop}") == "converged" for stop in stops):
+            return
+        assert time.monotonic() < deadline, f"no line search done at cylinder {cylinder} {stops}"
 
 
 def _first_with(reports, cylinder: int, stop: str, reason: str):
@@ -331,23 +347,35 @@ def _first_with(reports, cylinder: int, stop: str, reason: str):
 
 
 def test_requested_reinit_restarts_from_the_table(bench):
-    # The reason reported is the last one, and the fixture leaves bench_request on
-    # every stop: a supply step first reinitialises every stop (the supervisor's
-    # reason), so a bench_request seen after the request is this one.
+    # The reason reported is the last one. A supply step first reinitialises every
+    # stop (the supervisor's reason); the request is sent only once the ECU measures
+    # the new supply and every stop has shown that reinitialisation, so none of it
+    # can land after the request, and a bench_request seen after it is this one.
+    # (A fresh emulator has never seen a bench_request; a shared one was left with
+    # bench_request everywhere by the fixture: a supply_voltage reason is this step's.)
+    # And only once the cylinder's optimisers have moved on since (a line search
+    # done, or converged), so that iteration 0 and a search going on after the
+    # request show a restart that happened.
     with bench.cycle_reports(timeout_s=WAIT_S) as reports:
         bench.set_operating_point(u_supply_V=10.0)
-        _until_no_bench_request(reports)
+        _until_every_stop_shows(reports, "supply_voltage")
+        bench.wait_for(lambda: abs(bench.status().u_supply_meas_V - 10.0) < 0.5, WAIT_S)
+        _until_searched(reports, 2, "open", "close")
         assert bench.request_reinit(cylinder=2).result == "accepted"
         cycle, r = _first_with(reports, 2, "open", "bench_request")
     assert r.reinit_reason_close == "bench_request"
-    assert r.iter_open == 0 and r.iter_close == 0       # restarted: no line search done
+    # restarted: no line search done, searching again
+    assert r.iter_open == 0 and r.iter_close == 0
+    assert r.state_open != "converged" and r.state_close != "converged", r
     # the other cylinders were left alone
     assert all(cycle.cylinder(c).reinit_reason_open != "bench_request" for c in (1, 3, 4))
     # one stop only
     with bench.cycle_reports(timeout_s=WAIT_S) as reports:
+        _until_searched(reports, 3, "close")
         bench.request_reinit(cylinder=3, stop="closing")
         _, r3 = _first_with(reports, 3, "close", "bench_request")
     assert r3.reinit_reason_open != "bench_request" and r3.iter_close == 0
+    assert r3.state_close != "converged", r3
 
 
 def test_mode_change_takes_effect(bench):
