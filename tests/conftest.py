@@ -22,3 +22,16 @@ def pytest_configure(config):
 def shared_dir() -> Path:
     """The project's shared folder (format pages, external data): the repo's sibling ``../shared``."""
     return Path(__file__).resolve().parents[1].parent / "shared"
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """End any child process group a test left running (in this pytest process):
+    every test ends its own children on every path; this is the backstop for one
+    that did not (a leaked emulator would run on and load the cores)."""
+    import warnings
+
+    from procs import end_all
+    left = end_all()
+    if left:
+        warnings.warn(f"{left} child process group(s) were still running at the end of the "
+                      "session and were killed", stacklevel=1)

@@ -1,8 +1,18 @@
 """Child processes for the cross-process tests: the emulator's CLI and the
-bench tool's CLI, with every read of their output under a time-out."""
+bench tool's CLI, with every read of their output under a time-out.
+
+Every child starts in its own session (so its own process group) through
+:func:`popen_group`, and ends through :func:`end_group`: the signal asked for
+goes to the whole group, and the group is SIGKILLed afterwards whatever
+happened, so that no grandchild (a shell's command, a Dask nanny's worker)
+outlives the test. :func:`end_all` ends whatever a test left running (called
+at the end of each pytest process by ``conftest.py``): a leaked emulator would
+otherwise run on, and load the cores, for hours.
+"""
 
 from __future__ import annotations
 
+import os
 import queue
 import re
 import signal
@@ -17,13 +27,61 @@ import can
 REPO = Path(__file__).resolve().parent.parent
 GROUP = "239.74.163.2"
 
+_LIVE: set[subprocess.Popen] = set()
+
+
+def popen_group(argv: list[str], **kwargs) -> subprocess.Popen:
+    """``subprocess.Popen(argv, **kwargs)`` in a new session (its own process
+    group), remembered until :func:`end_group` ends it."""
+    proc = subprocess.Popen(argv, start_new_session=True, **kwargs)
+    _LIVE.add(proc)
+    return proc
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):   # the group is gone already
+        pass
+
+
+def end_group(proc: subprocess.Popen, sig: int | None = signal.SIGTERM,
+              timeout_s: float = 20.0) -> int:
+    """End a child started by :func:`popen_group` and everything in its group.
+
+    :param sig: sent to the group if the child still runs (``None``: none, only wait).
+    :param timeout_s: how long the child has to end after ``sig`` before SIGKILL.
+    :returns: the child's exit code (negative: the signal that ended it).
+    """
+    try:
+        if proc.poll() is None and sig is not None:
+            _signal_group(proc, sig)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            pass
+    finally:
+        # always, also after a clean exit: a grandchild may still hold the group
+        _signal_group(proc, signal.SIGKILL)
+        proc.wait()
+        _LIVE.discard(proc)
+    return proc.returncode
+
+
+def end_all() -> int:
+    """SIGKILL every group still running from :func:`popen_group`; returns how many."""
+    left = [p for p in _LIVE if p.poll() is None]
+    for proc in list(_LIVE):
+        end_group(proc, signal.SIGKILL, timeout_s=5.0)
+    return len(left)
+
 
 class Child:
     """A child process whose stdout lines are read by a thread (so a wait has a time-out)."""
 
     def __init__(self, argv: list[str]):
-        self.proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True)
+        self.proc = popen_group(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
         self.lines: queue.Queue[str] = queue.Queue()
         self.stdout: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -58,18 +116,13 @@ class Child:
         try:
             return self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
+            end_group(self.proc, signal.SIGKILL)
             raise AssertionError(f"still running after {timeout_s} s") from None
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 20.0) -> int:
-        """Send ``sig`` (if running) and wait; SIGKILL if it does not end. Returns the exit code."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        """Send ``sig`` (if running) to its group and wait; SIGKILL if it does not end.
+        Returns the exit code."""
+        end_group(self.proc, sig, timeout_s)
         self._reader.join(timeout=5)
         return self.proc.returncode
 
@@ -90,7 +143,11 @@ class Emulator(Child):
         super().__init__([sys.executable, "-m", "ecu_emulator.cli", *bus_args,
                           *(["--fast"] if fast else []), "--log-level", "warning", *extra])
         if transport == "remote":
-            self.url = self.wait_line(r"(ws://127\.0\.0\.1:\d+/)").group(1)
+            try:
+                self.url = self.wait_line(r"(ws://127\.0\.0\.1:\d+/)").group(1)
+            except BaseException:       # never started for the test: the test cannot stop it
+                self.stop(signal.SIGKILL)
+                raise
             self.port = int(self.url.rsplit(":", 1)[1].strip("/"))
 
     def bus_args(self) -> list[str]:

@@ -35,6 +35,7 @@ from bench_tool.client import BenchClient, CommandRejected, NoEcuResponse, WaitT
 from ecu_emulator import cli
 from ecu_emulator.can_node import CanNode
 from ecu_emulator.ecu import Ecu, warm_up
+from procs import end_group, popen_group
 from waiting import PipeReader
 
 REPO = Path(__file__).resolve().parent.parent
@@ -100,7 +101,7 @@ class SubprocessEmulator:
                         "--bus-kwargs", "hop_limit=0", f"port={self.port}", "fd=False"]
         else:
             raise ValueError(transport)
-        self.proc = subprocess.Popen(
+        self.proc = popen_group(
             [sys.executable, "-m", "ecu_emulator.cli", *bus_args, "--fast",
              "--log-level", "warning", *extra],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -111,8 +112,7 @@ class SubprocessEmulator:
             try:    # "ecu-emulator: serving ws://127.0.0.1:PORT/"
                 self.url = self.out.wait_for(r"(ws://127\.0\.0\.1:\d+/)", 60).group(1)
             except AssertionError as exc:
-                self.proc.kill()
-                self.proc.wait()
+                end_group(self.proc, signal.SIGKILL)
                 raise RuntimeError(f"emulator did not start: {exc} {self.err.text()}") from None
 
     def bus(self) -> can.BusABC:
@@ -136,13 +136,7 @@ class SubprocessEmulator:
                 assert time.monotonic() < deadline, "emulator did not answer"
 
     def close(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        end_group(self.proc, signal.SIGTERM, timeout_s=60)
         self.stderr = self.err.text()
         self.out.text()
         self.proc.stdout.close()
@@ -605,8 +599,7 @@ def test_emulator_process_dies_then_clear_error():
     client = BenchClient(bus)
     try:
         client.set_operating_point(**OP)
-        emu.proc.kill()
-        emu.proc.wait()
+        end_group(emu.proc, signal.SIGKILL)
         t0 = time.monotonic()
         with pytest.raises(NoEcuResponse):
             client.ping()

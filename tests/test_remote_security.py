@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -18,7 +19,7 @@ import pytest
 
 from bench_tool.transport import (TransportPolicyError, check_loopback_bus, client_channel,
                                   read_token_file)
-from procs import GROUP, REPO, Emulator
+from procs import GROUP, REPO, Emulator, end_group, popen_group
 
 TOKEN = "s3cret-T0ken"
 
@@ -170,17 +171,16 @@ def test_the_bench_refuses_udp_multicast_off_the_host_before_sending(tmp_path):
         assert "hop_limit=0" in refused.stdout and "Traceback" not in refused.stdout + refused.stderr
         # the positive control: the same command on the host-local bus is heard by the ear,
         # and nothing it heard is older than the end of the refused command
-        allowed = subprocess.Popen([sys.executable, "-m", "bench_tool.cli", "monitor", "--plain",
-                                    "--duration", "3", "-i", "udp_multicast", "-c", GROUP,
-                                    "--bus-kwargs", "hop_limit=0", f"port={port}", "fd=False"],
-                                   cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        allowed = popen_group([sys.executable, "-m", "bench_tool.cli", "monitor", "--plain",
+                               "--duration", "3", "-i", "udp_multicast", "-c", GROUP,
+                               "--bus-kwargs", "hop_limit=0", f"port={port}", "fd=False"],
+                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             first = None
             deadline = time.monotonic() + 60
             while first is None and time.monotonic() < deadline:
                 first = ear.recv(timeout=1.0)
         finally:
-            allowed.kill()
-            allowed.wait()
+            end_group(allowed, signal.SIGKILL)
     assert first is not None, "the allowed bench sent nothing: the control failed"
     assert first.timestamp > t_refused

@@ -8,6 +8,7 @@ import sys
 import uuid
 from pathlib import Path
 
+from procs import end_group, popen_group
 from waiting import PipeReader, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -15,7 +16,7 @@ URL = r"(ws://127\.0\.0\.1:\d+/)"     # "ecu-emulator: serving ws://127.0.0.1:PO
 
 
 def test_can_logger_and_cantools_decode_read_the_emulator(tmp_path):
-    emu = subprocess.Popen(
+    emu = popen_group(
         [sys.executable, "-m", "ecu_emulator.cli", "--interface", "virtual", "--channel",
          f"tp-{uuid.uuid4().hex[:8]}", "--serve-remote", "127.0.0.1:0", "--fast", "--duration", "120",
          "--log-level", "error"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
@@ -23,18 +24,17 @@ def test_can_logger_and_cantools_decode_read_the_emulator(tmp_path):
     try:
         url = PipeReader(emu.stdout, "emulator stdout").wait_for(URL, 60).group(1)
         log = tmp_path / "emulator.log"
-        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "remote", "-c", url,
-                                   "-f", str(log)], stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL)
+        logger = popen_group([sys.executable, "-m", "can.logger", "-i", "remote", "-c", url,
+                              "-f", str(log)], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
         try:
             wait_until(lambda: log.exists() and log.stat().st_size >= 20_000, 60,
                        "can.logger to write 20 kB", interval_s=0.2)
         finally:
-            logger.send_signal(signal.SIGINT)
-            logger.wait(timeout=120)   # generous: it writes its file on the way out
+            # generous: it writes its file on the way out
+            end_group(logger, signal.SIGINT, timeout_s=120)
     finally:
-        emu.send_signal(signal.SIGTERM)
-        emu.wait(timeout=30)
+        end_group(emu, signal.SIGTERM, timeout_s=30)
     decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
                               str(REPO / "dbc" / "cng_injector.dbc")], stdin=log.open(),
                              capture_output=True, text=True, timeout=60)
@@ -65,7 +65,7 @@ def _tmux_screen(command: list[str], needles: tuple[str, ...], timeout_s: float 
 
 def test_cantools_monitor_and_can_viewer_show_the_emulator():
     """The curses tools on a terminal (tmux), against the emulator process."""
-    emu = subprocess.Popen(
+    emu = popen_group(
         [sys.executable, "-m", "ecu_emulator.cli", "--interface", "virtual", "--channel",
          f"tv-{uuid.uuid4().hex[:8]}", "--serve-remote", "127.0.0.1:0", "--speed", "1",
          "--duration", "180", "--log-level", "error"], cwd=REPO, stdout=subprocess.PIPE,
@@ -79,7 +79,6 @@ def test_cantools_monitor_and_can_viewer_show_the_emulator():
         viewer = _tmux_screen([sys.executable, "-m", "can.viewer", "-i", "remote", "-c", url],
                               ("0x200", "0x210", "0x211", "0x212", "0x213"))
     finally:
-        emu.send_signal(signal.SIGTERM)
-        emu.wait(timeout=30)
+        end_group(emu, signal.SIGTERM, timeout_s=30)
     assert "Errors: 0" in monitor
     assert all(f in viewer for f in ("0x200", "0x210", "0x211", "0x212", "0x213"))
