@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
 import time
@@ -17,7 +19,10 @@ import pytest
 
 from bench_tool.cli import main as bench_main
 from bench_tool.fleet_cli import scenario_steps
-from ecu_emulator.studies.fleet import FleetStep
+from ecu_emulator.studies.fleet import FleetSpec, FleetStep, InjectorTask, run_injector
+from ecu_emulator.studies.metrics import QUICK_SEARCH
+from procs import end_group, popen_group
+from waiting import PipeReader
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -104,7 +109,7 @@ def test_fleet_on_a_scheduler_and_worker_started_here(serial, tmp_path):
     sched_file = tmp_path / "scheduler.json"
     env = dict(os.environ, NUMBA_NUM_THREADS="1")
     log = open(tmp_path / "dask.log", "w")
-    procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1",
+    procs = [popen_group([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1",
                                "--port", "0", "--no-dashboard", "--scheduler-file",
                                str(sched_file)], stdout=log, stderr=subprocess.STDOUT, env=env)]
     try:
@@ -112,11 +117,10 @@ def test_fleet_on_a_scheduler_and_worker_started_here(serial, tmp_path):
                   "address" in sched_file.read_text(), 60, "the scheduler file")
         address = json.loads(sched_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
-        procs.append(subprocess.Popen([str(BIN / "dask"), "worker", "--scheduler-file",
-                                       str(sched_file), "--host", "127.0.0.1", "--nthreads", "1",
-                                       "--nworkers", "1", "--no-dashboard"],
-                                      stdout=log, stderr=subprocess.STDOUT, env=env,
-                                      cwd=tmp_path))
+        procs.append(popen_group([str(BIN / "dask"), "worker", "--scheduler-file",
+                                  str(sched_file), "--host", "127.0.0.1", "--nthreads", "1",
+                                  "--nworkers", "1", "--no-dashboard"],
+                                 stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path))
         from distributed import Client
         with Client(address, timeout=30) as c:
             c.wait_for_workers(1, timeout=120)
@@ -125,14 +129,10 @@ def test_fleet_on_a_scheduler_and_worker_started_here(serial, tmp_path):
         assert doc["injectors"] == serial["injectors"]
         assert address in doc["ran_on"]
     finally:
+        # the worker first (its nanny ends its worker process), then the scheduler;
+        # each whole group is killed after, so no worker process outlives the test
         for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+            end_group(p, signal.SIGTERM, timeout_s=30)
         log.close()
 
 
@@ -144,3 +144,50 @@ def test_unreachable_scheduler_exit_3(tmp_path, capsys):
     assert len(err) == 1 and "cannot connect to the Dask scheduler" in err[0]
 
 
+
+
+def test_ctrl_c_of_the_cli_writes_what_is_done_marked_incomplete(tmp_path):
+    """``bench-tool fleet`` on its own LocalCluster, interrupted as a terminal's
+    Ctrl-C does it (SIGINT to its whole process group: the CLI and its Dask
+    workers) once its progress shows a finished injector: exit 130, "interrupted"
+    in its output, fleet.json with the injectors done so far and ``complete: false``.
+
+    Two things made an earlier version of this test see exit 0, the run having
+    gone to its end: it interrupted the CLI in the pytest process itself, and an
+    xdist worker ignores SIGINT (execnet sets SIG_IGN), which also makes CPython's
+    interrupt_main() a no-op; and a child inherits an ignored SIGINT (CPython then
+    installs no KeyboardInterrupt handler). So the child here starts with SIGINT's
+    default disposition (``env --default-signal=INT``, as from a shell), and the
+    run is far longer than the time from the first finished injector to the
+    interrupt (400 injectors), so it is still going when the SIGINT comes.
+    """
+    n = 400
+    sc = tmp_path / "one.toml"
+    sc.write_text(ONE_POINT)
+    out = tmp_path / "int"
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    proc = popen_group(["env", "--default-signal=INT", str(BIN / "bench-tool"), "fleet",
+                        "--injectors", str(n), "--scenario", str(sc), "--quick", "--seed", "4",
+                        "--workers", "2", "--out", str(out)],
+                       cwd=tmp_path, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                       stderr=subprocess.PIPE, text=True)
+    stdout, stderr = PipeReader(proc.stdout, "fleet stdout"), PipeReader(proc.stderr, "fleet stderr")
+    try:
+        # the plain progress lines (stderr is not a terminal): "injector: D of N done"
+        stderr.wait_for(rf"^injector: [1-9]\d* of {n} done", 300)
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=120)
+    finally:
+        end_group(proc, signal.SIGKILL)
+    text = stdout.text() + stderr.text()
+    assert proc.returncode == 130, text
+    assert re.search(rf"interrupted: \d+ of {n} injectors done", text), text
+    assert "Traceback" not in text, text
+    doc = json.loads((out / "fleet.json").read_text())
+    assert doc["complete"] is False and doc["n_injectors"] == n
+    done = [inj["index"] for inj in doc["injectors"]]
+    assert 1 <= len(done) < n and done == sorted(set(done))
+    # what was written is the injectors' real result (the serial path, in this process)
+    spec = FleetSpec(steps=scenario_steps(sc), seed=4, space=QUICK_SEARCH)
+    first = doc["injectors"][0]
+    assert first == json.loads(json.dumps(run_injector(InjectorTask(first["index"], spec))))

@@ -26,8 +26,16 @@ Specification:
   -> its outcome carries ``error`` ("ExceptionType: message") and the other
   tasks go on; Ctrl-C (KeyboardInterrupt) -> the remaining tasks are
   cancelled and the result holds what finished, with ``complete=False``.
-* A rich progress bar (tasks done / total, elapsed, ETA) on stderr while it
-  runs, when ``progress`` is set.
+  The LocalCluster's worker processes are started with SIGINT ignored: a
+  terminal's Ctrl-C goes to the whole process group, and only this process
+  is to act on it (cancel, keep what finished, close the cluster), not each
+  worker with a KeyboardInterrupt traceback of its own. A Ctrl-C while the
+  cluster starts (those few seconds) is therefore ignored.
+* Progress on stderr while it runs, when ``progress`` is set: a rich
+  progress bar (tasks done / total, elapsed, ETA) on a terminal; elsewhere
+  (a pipe, a CI log, where rich would draw only the final bar) one plain
+  line ``NAME: D of N done`` after the first task and then at every
+  hundredth of the study and at its end.
 * Errors a user can cause (a scheduler that does not answer, a bad address)
   raise :class:`EngineError` with one clear message.
 """
@@ -165,20 +173,39 @@ def open_client(config: EngineConfig) -> Iterator[Any]:
         finally:
             client.close()
         return
-    cluster = LocalCluster(n_workers=config.n_local_workers(), threads_per_worker=1,
-                           processes=True, host="127.0.0.1", dashboard_address=None,
-                           worker_dashboard_address=None, env=dict(WORKER_ENV),
-                           silence_logs=logging.ERROR,
-                           # No dashboard; the scheduler's small HTTP server
-                           # (health, metrics) on a free port of 127.0.0.1
-                           # instead of 8787, which another cluster may hold.
-                           scheduler_kwargs={"dashboard": False,
-                                             "dashboard_address": "127.0.0.1:0"})
+    with _sigint_ignored_by_children():
+        cluster = LocalCluster(n_workers=config.n_local_workers(), threads_per_worker=1,
+                               processes=True, host="127.0.0.1", dashboard_address=None,
+                               worker_dashboard_address=None, env=dict(WORKER_ENV),
+                               silence_logs=logging.ERROR,
+                               # No dashboard; the scheduler's small HTTP server
+                               # (health, metrics) on a free port of 127.0.0.1
+                               # instead of 8787, which another cluster may hold.
+                               scheduler_kwargs={"dashboard": False,
+                                                 "dashboard_address": "127.0.0.1:0"})
     try:
         with Client(cluster) as client:
             yield client
     finally:
         cluster.close()
+
+
+@contextlib.contextmanager
+def _sigint_ignored_by_children() -> Iterator[None]:
+    """SIGINT ignored while the body runs, so that the processes it starts
+    inherit the ignored disposition (across exec; CPython then installs no
+    KeyboardInterrupt handler in them). Only in the main thread (where Python
+    handles signals); elsewhere a no-op."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _error_text(exc: BaseException) -> str:
@@ -214,18 +241,36 @@ def run_study(fn: Callable[[Any], Any], tasks: Sequence[Any], config: EngineConf
 
 @contextlib.contextmanager
 def _progress(enabled: bool, total: int, label: str) -> Iterator[Callable[[], None]]:
-    """A rich progress bar on stderr; yields ``advance()``."""
+    """Progress on stderr (see the module docstring); yields ``advance()``."""
     if not enabled:
         yield lambda: None
         return
     from rich.console import Console
+    console = Console(stderr=True)
+    if not console.is_terminal:
+        yield _plain_progress(total, label)
+        return
     from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
                                TimeElapsedColumn, TimeRemainingColumn)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                  console=Console(stderr=True), transient=False) as bar:
+                  console=console, transient=False) as bar:
         tid = bar.add_task(label, total=total)
         yield lambda: bar.advance(tid)
+
+
+def _plain_progress(total: int, label: str) -> Callable[[], None]:
+    """``advance()`` printing ``LABEL: D of N done`` lines (first, every 1 %, last)."""
+    import sys
+    step = max(1, total // 100)
+    done = 0
+
+    def advance() -> None:
+        nonlocal done
+        done += 1
+        if done == 1 or done % step == 0 or done == total:
+            print(f"{label}: {done} of {total} done", file=sys.stderr, flush=True)
+    return advance
 
 
 def _run_serial(fn, tasks, name, progress, on_outcome) -> StudyResult:
