@@ -51,13 +51,14 @@ import signal
 import struct
 import subprocess
 import termios
-import threading
 import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from procs import end_group, popen_group
+from waiting import PipeReader
 
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"
@@ -206,69 +207,58 @@ def _check_output(command: str, rc: int | None, output: str) -> None:
 
 
 def run_one_shot(rig: Rig, command: str) -> None:
+    proc = popen_group(["bash", "-c", rig.localise(command)], cwd=rig.cwd, env=rig.env,
+                       stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                       stderr=subprocess.STDOUT, text=True)
     try:
-        done = subprocess.run(["bash", "-c", rig.localise(command)], cwd=rig.cwd, env=rig.env,
-                              capture_output=True, text=True, timeout=ONE_SHOT_TIMEOUT_S,
-                              stdin=subprocess.DEVNULL)
-    except subprocess.TimeoutExpired as exc:
-        out = (exc.stdout or b"").decode(errors="replace") if isinstance(exc.stdout, bytes) else (exc.stdout or "")
-        raise AssertionError(_failure(command, f"still running after {ONE_SHOT_TIMEOUT_S:g} s", out)) from None
-    _check_output(command, done.returncode, done.stdout + done.stderr)
+        out = proc.communicate(timeout=ONE_SHOT_TIMEOUT_S)[0]
+    except subprocess.TimeoutExpired:
+        end_group(proc, signal.SIGKILL)
+        raise AssertionError(_failure(command, f"still running after {ONE_SHOT_TIMEOUT_S:g} s",
+                                      proc.communicate()[0])) from None
+    finally:
+        # also on pytest-timeout's exception: whatever the command started in the
+        # background (an emulator) goes with it
+        end_group(proc, signal.SIGKILL)
+    _check_output(command, proc.returncode, out)
 
 
 class Server:
-    """A background emulator; :meth:`stop` ends it with SIGTERM and checks it."""
+    """A background emulator; :meth:`stop` ends it with SIGTERM and checks it,
+    :meth:`kill` ends its process group on any other path."""
 
     def __init__(self, rig: Rig, command: str):
         self.command = command
         kind = transport(command)
         if kind == "udp_multicast" and not rig.udp_port:
             rig.udp_port = 40000 + uuid.uuid4().int % 20000
-        self.proc = subprocess.Popen(["bash", "-c", "exec " + rig.localise(command)], cwd=rig.cwd,
-                                     env=rig.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, start_new_session=True)
-        self.output: list[str] = []
-        # running: "ECU on <bus>" is logged once the bus is open and SIGTERM is handled
-        self._readline_until(lambda text: "ECU on " in text)
-        if kind == "remote":
-            if not re.search(r"ws://127\.0\.0\.1:\d+/", self.text()):
-                self._readline_until(lambda text: "ws://127.0.0.1:" in text)
-            rig.url = re.findall(r"(ws://127\.0\.0\.1:\d+/)", self.text())[-1]
-        self._reader = threading.Thread(target=self._drain, daemon=True)
-        self._reader.start()
-
-    def _readline_until(self, found) -> str:
+        self.proc = popen_group(["bash", "-c", "exec " + rig.localise(command)], cwd=rig.cwd,
+                                env=rig.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
         assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.output.append(line)
-            if found(line):
-                return line
-        raise AssertionError(_failure(self.command, f"ended with exit code {self.proc.wait()}",
-                                      self.text()))
-
-    def _drain(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.output.append(line)
+        self._out = PipeReader(self.proc.stdout, command)
+        try:
+            # running: "ECU on <bus>" is logged once the bus is open and SIGTERM is handled
+            self._out.wait_for(r"ECU on ", READY_TIMEOUT_S)
+            if kind == "remote":
+                rig.url = self._out.wait_for(r"(ws://127\.0\.0\.1:\d+/)", READY_TIMEOUT_S).group(1)
+        except AssertionError:
+            self.kill()
+            raise AssertionError(_failure(self.command, f"did not start (exit code "
+                                          f"{self.proc.returncode})", self.text())) from None
+        except BaseException:           # pytest-timeout's exception: never leave it running
+            self.kill()
+            raise
 
     def text(self) -> str:
-        return "".join(self.output)
+        return self._out.text(timeout_s=0 if self.proc.poll() is None else EXIT_TIMEOUT_S)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            rc = self.proc.wait(timeout=EXIT_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            rc = self.proc.wait()
-        self._reader.join(timeout=EXIT_TIMEOUT_S)
+        rc = end_group(self.proc, signal.SIGTERM, timeout_s=EXIT_TIMEOUT_S)
         _check_output(self.command, rc, self.text())
 
     def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+        end_group(self.proc, signal.SIGKILL)
 
 
 def run_terminal(rig: Rig, command: str, fam: Family) -> None:
@@ -276,8 +266,8 @@ def run_terminal(rig: Rig, command: str, fam: Family) -> None:
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 50, 170, 0, 0))
     env = {**rig.env, "TERM": "xterm-256color", "COLUMNS": "170", "LINES": "50"}
-    proc = subprocess.Popen(["bash", "-c", "exec " + rig.localise(command)], cwd=rig.cwd, env=env,
-                            stdin=slave, stdout=slave, stderr=slave, start_new_session=True)
+    proc = popen_group(["bash", "-c", "exec " + rig.localise(command)], cwd=rig.cwd, env=env,
+                       stdin=slave, stdout=slave, stderr=slave)
     os.close(slave)
     screen = bytearray()
 
@@ -298,8 +288,7 @@ def run_terminal(rig: Rig, command: str, fam: Family) -> None:
         if not re.search(fam.ready, text()):
             if proc.poll() is not None:        # ended by itself: say how
                 _check_output(command, proc.returncode, text())
-            proc.kill()
-            proc.wait()
+            end_group(proc, signal.SIGKILL)
             raise AssertionError(_failure(command, f"never showed {fam.ready!r} (exit code "
                                           f"{proc.returncode})", text()))
         if fam.stop == "SIGINT":
@@ -310,11 +299,11 @@ def run_terminal(rig: Rig, command: str, fam: Family) -> None:
         while proc.poll() is None and time.monotonic() < deadline:
             read(0.2)
         if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+            end_group(proc, signal.SIGKILL)
             raise AssertionError(_failure(command, f"did not end after {fam.stop}", text()))
         read(0.1)
     finally:
+        end_group(proc, signal.SIGKILL)     # on every path, also when it ended by itself
         os.close(master)
     _check_output(command, proc.returncode, text())
 
@@ -323,20 +312,23 @@ def run_logger(rig: Rig, command: str) -> None:
     """Run a logger until its ``-f`` file holds frames, then SIGINT (Ctrl-C)."""
     args = shlex.split(command)
     log = rig.cwd / args[args.index("-f") + 1]
-    proc = subprocess.Popen(["bash", "-c", "exec " + rig.localise(command)], cwd=rig.cwd,
-                            env=rig.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + READY_TIMEOUT_S
-    while proc.poll() is None and time.monotonic() < deadline and \
-            (not log.exists() or log.stat().st_size < 20_000):
-        time.sleep(0.2)    # a file growing: there is nothing to wait on but its size
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
+    proc = popen_group(["bash", "-c", "exec " + rig.localise(command)], cwd=rig.cwd,
+                       env=rig.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                       stderr=subprocess.STDOUT, text=True)
     try:
-        out, _ = proc.communicate(timeout=EXIT_TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while proc.poll() is None and time.monotonic() < deadline and \
+                (not log.exists() or log.stat().st_size < 20_000):
+            time.sleep(0.2)    # a file growing: there is nothing to wait on but its size
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            end_group(proc, signal.SIGKILL)
+            out, _ = proc.communicate()
+    finally:
+        end_group(proc, signal.SIGKILL)
     _check_output(command, proc.returncode, out)
     assert log.exists() and log.stat().st_size >= 20_000, _failure(command, "logged too little", out)
 
