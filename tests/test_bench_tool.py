@@ -24,14 +24,16 @@ DBC = SCENARIOS.parent / "dbc" / "cng_injector.dbc"
 
 
 @pytest.fixture
-def emulator():
-    """A running emulator (as fast as possible) on a fresh virtual channel."""
+def emulator(request):
+    """A running emulator on a fresh virtual channel: as fast as possible, or at
+    the speed of an indirect parameter (``1.0`` = real time)."""
+    speed = getattr(request, "param", None)
     channel = f"bench-test-{uuid.uuid4().hex[:8]}"
     stop = threading.Event()
     warm_up()       # as the CLI does: no JIT in the node's first cycle
     with can.Bus(interface="virtual", channel=channel) as bus:
         node = CanNode(Ecu(EcuConfig(), seed=3), bus)
-        thread = threading.Thread(target=node.run, args=(stop,), kwargs={"speed": None}, daemon=True)
+        thread = threading.Thread(target=node.run, args=(stop,), kwargs={"speed": speed}, daemon=True)
         thread.start()
         # running before a one-shot command (1.5 s to answer) is given it
         wait_until(lambda: node.stats.cycles > 0, 60, "the emulator's first cycle")
@@ -142,6 +144,10 @@ def test_dashboard_shows_all_eight_optimisers(client):
         model.stop()
 
 
+# In real time, as a bench runs it: an emulator thread running as fast as possible
+# holds the GIL nearly all the time (its numba kernels do not release it), and every
+# key the headless app handles then waits for it (1-2 s a key, 30 s for this test).
+@pytest.mark.parametrize("emulator", [1.0], indirect=True, ids=["real_time"])
 def test_interactive_keys_change_the_operating_point_on_the_bus(client, tmp_path):
     import asyncio
 
