@@ -152,21 +152,21 @@ def test_ctrl_c_of_the_cli_writes_what_is_done_marked_incomplete(tmp_path):
     workers) once its progress shows a finished injector: exit 130, "interrupted"
     in its output, fleet.json with the injectors done so far and ``complete: false``.
 
-    Two things made an earlier version of this test see exit 0, the run having
-    gone to its end: it interrupted the CLI in the pytest process itself, and an
-    xdist worker ignores SIGINT (execnet sets SIG_IGN), which also makes CPython's
-    interrupt_main() a no-op; and a child inherits an ignored SIGINT (CPython then
-    installs no KeyboardInterrupt handler). So the child here starts with SIGINT's
-    default disposition (``env --default-signal=INT``, as from a shell), and the
-    run is far longer than the time from the first finished injector to the
-    interrupt (400 injectors), so it is still going when the SIGINT comes.
+    Why an earlier version (the CLI run inside the pytest process, interrupted
+    with ``_thread.interrupt_main()``) saw exit 0, the run having gone to its end:
+    a test run started as a background job has SIGINT ignored, and then
+    interrupt_main() does nothing; ``conftest.py`` now restores Python's handler,
+    so this child starts with the default disposition. The run is far longer
+    than the time from the first finished injector to the interrupt (400
+    injectors), so it is still going when the SIGINT comes, and the output must
+    say it was interrupted.
     """
     n = 400
     sc = tmp_path / "one.toml"
     sc.write_text(ONE_POINT)
     out = tmp_path / "int"
     env = dict(os.environ, NUMBA_NUM_THREADS="1")
-    proc = popen_group(["env", "--default-signal=INT", str(BIN / "bench-tool"), "fleet",
+    proc = popen_group([str(BIN / "bench-tool"), "fleet",
                         "--injectors", str(n), "--scenario", str(sc), "--quick", "--seed", "4",
                         "--workers", "2", "--out", str(out)],
                        cwd=tmp_path, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
