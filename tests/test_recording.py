@@ -55,8 +55,12 @@ def test_record_replay_decode_round_trip(tmp_path, db, suffix):
         t.start()
         for f in frames:
             tx.send(f)
-        t.join(timeout=10)
+        # generous (load): the recorder ends at max_frames; the MF4 writer builds
+        # its file at close, which took over 10 s in a loaded run
+        t.join(timeout=120)
         stop.set()
+        t.join(timeout=10)
+    assert not t.is_alive(), "the recorder did not end"
     assert result["stats"].frames == len(frames)
     back = read_frames(path)
     assert [(m.arbitration_id, bytes(m.data)) for m in back] == [(m.arbitration_id, bytes(m.data)) for m in frames]

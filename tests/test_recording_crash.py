@@ -92,7 +92,8 @@ def make_recording(path, n: int = 200) -> list[can.Message]:
         t.start()
         for f in frames:
             tx.send(f)
-        t.join(timeout=30)
+        t.join(timeout=120)     # generous (load): an MF4 is built at close
+    assert not t.is_alive(), "the recorder did not end"
     assert result["s"].frames == n
     return frames
 
