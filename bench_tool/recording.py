@@ -66,6 +66,18 @@ class RecordingWriteError(RecordingError):
     """Writing failed part-way (full disk, I/O error); what was synced before stays readable."""
 
 
+def _mf4_channel(msg: can.Message) -> can.Message:
+    """``msg`` with a channel MF4 can store: python-can's MF4 writer takes the
+    trailing number of the channel name (``channel2int``) into a uint8
+    BusChannel and raises OverflowError above 255 (a virtual channel named
+    ``...-455``); such a channel is written as 0 (unknown)."""
+    from can.util import channel2int
+    number = channel2int(msg.channel)
+    if number is not None and not 0 <= number <= 255:
+        msg.channel = 0
+    return msg
+
+
 def journal_path(path: str | Path) -> Path:
     """The append-only journal an ``.mf4`` recording is written to until it is closed."""
     path = Path(path)
@@ -183,7 +195,7 @@ class CrashSafeWriter:
         try:
             with can.LogReader(str(journal)) as reader, MF4Writer(str(self.path)) as mf4:
                 for msg in reader:
-                    mf4.on_message_received(msg)
+                    mf4.on_message_received(_mf4_channel(msg))
         except OSError as exc:
             raise RecordingWriteError(f"{self.path}: cannot write the MF4 file ({exc.strerror or exc}); "
                                  f"the frames are in {journal}") from None

@@ -42,6 +42,28 @@ def channel():
     return f"test-rec-{uuid.uuid4().hex}"
 
 
+def test_mf4_recording_of_a_bus_whose_channel_number_exceeds_255(tmp_path, db):
+    """MF4 stores the bus channel as uint8; python-can takes the trailing number of
+    a channel name (``...-455``), so a recording of such a bus failed at close
+    (OverflowError, seen in a shuffled run with a random channel name ending in
+    digits). Now every frame is written, on channel 0."""
+    ch = f"{channel()}-455"
+    path = tmp_path / "rec.mf4"
+    frames = ecu_like_frames(db)
+    with can.Bus(interface="virtual", channel=ch) as rx, can.Bus(interface="virtual", channel=ch) as tx:
+        result = {}
+        t = threading.Thread(target=lambda: result.update(stats=record(rx, path,
+                                                                        max_frames=len(frames))))
+        t.start()
+        for f in frames:
+            tx.send(f)
+        t.join(timeout=120)
+    assert not t.is_alive() and result["stats"].frames == len(frames)
+    back = read_frames(path)
+    assert [(m.arbitration_id, bytes(m.data)) for m in back] == \
+        [(m.arbitration_id, bytes(m.data)) for m in frames]
+
+
 @pytest.mark.parametrize("suffix", FORMATS)
 def test_record_replay_decode_round_trip(tmp_path, db, suffix):
     ch = channel()
