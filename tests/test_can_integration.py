@@ -463,11 +463,17 @@ def test_invalid_requests_are_clear_errors(bench):
 def test_a_cycle_stream_buffers_from_its_creation_and_stops_when_closed(bench):
     """Cycles that complete between cycle_reports() and the first next() are not lost
     (a stream opened before a command sees every cycle after it)."""
-    start = next_cycles(bench, 1)[-1].engine_cycle
+    next_cycles(bench, 1)
+    # cylinder 2 fires last: the cycles up to `before` were complete before the
+    # stream existed, and the first to complete after it is at most `after` + 1
+    # (bounds read around its creation, not assumed: a --fast emulator on loaded
+    # cores completes several cycles between two statements of this test)
+    before = bench.latest(2).engine_cycle
     stream = bench.cycle_reports(timeout_s=WAIT_S)
-    bench.wait_for(lambda: (r := bench.latest(2)) and r.engine_cycle >= start + 4, WAIT_S)
+    after = bench.latest(2).engine_cycle
+    bench.wait_for(lambda: (r := bench.latest(2)) and r.engine_cycle >= after + 4, WAIT_S)
     first = next(stream)
-    assert first.engine_cycle <= start + 2
+    assert before < first.engine_cycle <= after + 1, (before, first.engine_cycle, after)
     following = [next(stream).engine_cycle for _ in range(3)]
     assert following == list(range(first.engine_cycle + 1, first.engine_cycle + 4))
     stream.close()
