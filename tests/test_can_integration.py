@@ -35,6 +35,7 @@ from bench_tool.client import BenchClient, CommandRejected, NoEcuResponse, WaitT
 from ecu_emulator import cli
 from ecu_emulator.can_node import CanNode
 from ecu_emulator.ecu import Ecu, warm_up
+from procs import end_group, popen_group
 from waiting import PipeReader
 
 REPO = Path(__file__).resolve().parent.parent
@@ -100,7 +101,7 @@ class SubprocessEmulator:
                         "--bus-kwargs", "hop_limit=0", f"port={self.port}", "fd=False"]
         else:
             raise ValueError(transport)
-        self.proc = subprocess.Popen(
+        self.proc = popen_group(
             [sys.executable, "-m", "ecu_emulator.cli", *bus_args, "--fast",
              "--log-level", "warning", *extra],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -111,8 +112,7 @@ class SubprocessEmulator:
             try:    # "ecu-emulator: serving ws://127.0.0.1:PORT/"
                 self.url = self.out.wait_for(r"(ws://127\.0\.0\.1:\d+/)", 60).group(1)
             except AssertionError as exc:
-                self.proc.kill()
-                self.proc.wait()
+                end_group(self.proc, signal.SIGKILL)
                 raise RuntimeError(f"emulator did not start: {exc} {self.err.text()}") from None
 
     def bus(self) -> can.BusABC:
@@ -136,13 +136,7 @@ class SubprocessEmulator:
                 assert time.monotonic() < deadline, "emulator did not answer"
 
     def close(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        end_group(self.proc, signal.SIGTERM, timeout_s=60)
         self.stderr = self.err.text()
         self.out.text()
         self.proc.stdout.close()
@@ -239,7 +233,7 @@ def next_cycles(client: BenchClient, n: int, timeout_s: float = 90.0):
 
 # ----------------------------------------------------------------------- behaviour
 
-def test_reports_status_and_cycle_grouping(bench):
+def test_reports_status_and_cycle_grouping(bench, request):
     cycles = next_cycles(bench, 5)
     numbers = [c.engine_cycle for c in cycles]
     assert numbers == list(range(numbers[0], numbers[0] + 5))
@@ -257,7 +251,14 @@ def test_reports_status_and_cycle_grouping(bench):
     assert st.u_supply_meas_V == pytest.approx(13.5, abs=0.5)
     assert st.p_gas_meas_bar == pytest.approx(8.0, abs=0.5)
     assert all(t is not None and -40 <= t <= 200 for t in st.coil_temps_degC)
-    assert sum(bench.rx_errors.values()) == 0
+    errors = dict(bench.rx_errors)
+    if request.node.callspec.params["bench"] == "udp_multicast":
+        # UDP drops datagrams when the receiving thread falls behind on loaded
+        # cores (seen: 4 counter gaps in a flake-hunt run): a gap in the E2E
+        # counter is then loss, not corruption, and must stay rare
+        lost = errors.pop("counter")
+        assert lost <= max(2, bench.frames_rx // 100), (lost, bench.frames_rx)
+    assert sum(errors.values()) == 0, errors
     assert bench.latest(1) is not None and bench.latest(1).engine_cycle >= numbers[0]
     # next_cycles: only cycles completed after the call, consecutive
     last_before = bench.latest(2).engine_cycle
@@ -308,16 +309,32 @@ def test_operating_point_change_reinitialises_and_energies_fall(bench):
     assert statistics.median(reductions) >= 10, reductions
 
 
-def _until_no_bench_request(reports) -> None:
-    """Consume ``reports`` (within WAIT_S) until a complete cycle in which no stop
-    reports bench_request as its last reinitialisation reason."""
+def _until_every_stop_shows(reports, reason: str) -> None:
+    """Consume ``reports`` (within WAIT_S) until every stop of every cylinder has
+    shown ``reason`` as its last reinitialisation reason, each in its own cycle
+    (the reinitialisations of one change need not land in one cycle)."""
+    missing = {(c, stop) for c in (1, 2, 3, 4) for stop in ("open", "close")}
     deadline = time.monotonic() + WAIT_S
     for cycle in reports:
-        if len(cycle.cylinders) == 4 and all(
-                "bench_request" not in (r.reinit_reason_open, r.reinit_reason_close)
-                for r in cycle.cylinders):
+        missing -= {(r.cylinder, stop) for r in cycle.cylinders for stop in ("open", "close")
+                    if getattr(r, f"reinit_reason_{stop}") == reason}
+        if not missing:
             return
-        assert time.monotonic() < deadline, f"still a bench_request reason: {cycle}"
+        assert time.monotonic() < deadline, f"no {reason} reason yet at {sorted(missing)}"
+
+
+def _until_searched(reports, cylinder: int, *stops: str) -> None:
+    """Consume ``reports`` (within WAIT_S) until ``cylinder``'s optimisers of
+    ``stops`` have moved on since their last restart (a line minimisation done,
+    or converged), so that a restart afterwards is seen (iteration 0, searching
+    again) and a missing one is not mistaken for it."""
+    deadline = time.monotonic() + WAIT_S
+    for cycle in reports:
+        r = cycle.cylinder(cylinder)
+        if r is not None and all(getattr(r, f"iter_{stop}") >= 1
+                                 or getattr(r, f"state_{stop}") == "converged" for stop in stops):
+            return
+        assert time.monotonic() < deadline, f"no line search done at cylinder {cylinder} {stops}"
 
 
 def _first_with(reports, cylinder: int, stop: str, reason: str):
@@ -331,23 +348,35 @@ def _first_with(reports, cylinder: int, stop: str, reason: str):
 
 
 def test_requested_reinit_restarts_from_the_table(bench):
-    # The reason reported is the last one, and the fixture leaves bench_request on
-    # every stop: a supply step first reinitialises every stop (the supervisor's
-    # reason), so a bench_request seen after the request is this one.
+    # The reason reported is the last one. A supply step first reinitialises every
+    # stop (the supervisor's reason); the request is sent only once the ECU measures
+    # the new supply and every stop has shown that reinitialisation, so none of it
+    # can land after the request, and a bench_request seen after it is this one.
+    # (A fresh emulator has never seen a bench_request; a shared one was left with
+    # bench_request everywhere by the fixture: a supply_voltage reason is this step's.)
+    # And only once the cylinder's optimisers have moved on since (a line search
+    # done, or converged), so that iteration 0 and a search going on after the
+    # request show a restart that happened.
     with bench.cycle_reports(timeout_s=WAIT_S) as reports:
         bench.set_operating_point(u_supply_V=10.0)
-        _until_no_bench_request(reports)
+        _until_every_stop_shows(reports, "supply_voltage")
+        bench.wait_for(lambda: abs(bench.status().u_supply_meas_V - 10.0) < 0.5, WAIT_S)
+        _until_searched(reports, 2, "open", "close")
         assert bench.request_reinit(cylinder=2).result == "accepted"
         cycle, r = _first_with(reports, 2, "open", "bench_request")
     assert r.reinit_reason_close == "bench_request"
-    assert r.iter_open == 0 and r.iter_close == 0       # restarted: no line search done
+    # restarted: no line search done, searching again
+    assert r.iter_open == 0 and r.iter_close == 0
+    assert r.state_open != "converged" and r.state_close != "converged", r
     # the other cylinders were left alone
     assert all(cycle.cylinder(c).reinit_reason_open != "bench_request" for c in (1, 3, 4))
     # one stop only
     with bench.cycle_reports(timeout_s=WAIT_S) as reports:
+        _until_searched(reports, 3, "close")
         bench.request_reinit(cylinder=3, stop="closing")
         _, r3 = _first_with(reports, 3, "close", "bench_request")
     assert r3.reinit_reason_open != "bench_request" and r3.iter_close == 0
+    assert r3.state_close != "converged", r3
 
 
 def test_mode_change_takes_effect(bench):
@@ -441,11 +470,17 @@ def test_invalid_requests_are_clear_errors(bench):
 def test_a_cycle_stream_buffers_from_its_creation_and_stops_when_closed(bench):
     """Cycles that complete between cycle_reports() and the first next() are not lost
     (a stream opened before a command sees every cycle after it)."""
-    start = next_cycles(bench, 1)[-1].engine_cycle
+    next_cycles(bench, 1)
+    # cylinder 2 fires last: the cycles up to `before` were complete before the
+    # stream existed, and the first to complete after it is at most `after` + 1
+    # (bounds read around its creation, not assumed: a --fast emulator on loaded
+    # cores completes several cycles between two statements of this test)
+    before = bench.latest(2).engine_cycle
     stream = bench.cycle_reports(timeout_s=WAIT_S)
-    bench.wait_for(lambda: (r := bench.latest(2)) and r.engine_cycle >= start + 4, WAIT_S)
+    after = bench.latest(2).engine_cycle
+    bench.wait_for(lambda: (r := bench.latest(2)) and r.engine_cycle >= after + 4, WAIT_S)
     first = next(stream)
-    assert first.engine_cycle <= start + 2
+    assert before < first.engine_cycle <= after + 1, (before, first.engine_cycle, after)
     following = [next(stream).engine_cycle for _ in range(3)]
     assert following == list(range(first.engine_cycle + 1, first.engine_cycle + 4))
     stream.close()
@@ -577,8 +612,7 @@ def test_emulator_process_dies_then_clear_error():
     client = BenchClient(bus)
     try:
         client.set_operating_point(**OP)
-        emu.proc.kill()
-        emu.proc.wait()
+        end_group(emu.proc, signal.SIGKILL)
         t0 = time.monotonic()
         with pytest.raises(NoEcuResponse):
             client.ping()
