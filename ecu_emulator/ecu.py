@@ -36,8 +36,8 @@ from .controller.channel import (BaseTable, ChannelConfig, CylinderController, S
 from .controller.supervisor import Decision, FuzzySupervisor, SupervisorConfig, SupervisorInput
 from .ecu_types import (ControlMode, CycleReport, CylinderReport, EcuStatus,
                         OperatingPointCommand, PulsePatternUs, ReinitReason)
-from .plant import (BrakePulse, DrivePattern, Effect, Impact, InjectorParameters, OperatingPoint,
-                    Trace, default_injector, simulate_batch)
+from .plant import (BrakePulse, DrivePattern, Effect, InjectorParameters, OperatingPoint, Trace,
+                    default_injector, simulate_batch)
 
 __all__ = ["Ecu", "EcuConfig", "ScatterSpec", "ThermalModel", "OPERATING_RANGES"]
 
@@ -494,19 +494,18 @@ class Ecu:
     def _report(self, i: int, pattern: PulsePatternUs, w_open: float, w_close: float,
                 t_est: float, tr: Trace) -> CylinderReport:
         ctrl = self.controllers[i]
-        fo, fc = tr.first_impact("pole"), tr.first_impact("seat")
+        true = tr.summary(ctrl.config.window)
         return CylinderReport(
             cylinder=i + 1, pattern=pattern, w_open=float(w_open), w_close=float(w_close),
-            w_open_true=tr.bouncing_energy("pole", ctrl.config.window),
-            w_close_true=tr.bouncing_energy("seat", ctrl.config.window),
+            w_open_true=true.w_pole, w_close_true=true.w_seat,
             iter_open=ctrl.iteration("opening"), iter_close=ctrl.iteration("closing"),
             state_open=ctrl.state("opening"), state_close=ctrl.state("closing"),
             reinit_reason_open=ctrl.reinit_reason("opening"),
             reinit_reason_close=ctrl.reinit_reason("closing"),
             coil_temp_est_C=float(t_est),
-            impact_velocity_open_m_s=abs(fo.v_before_m_s) if fo is not None else 0.0,
-            impact_velocity_close_m_s=abs(fc.v_before_m_s) if fc is not None else 0.0,
-            rebound_open_m=_rebound(tr, "pole", fo), rebound_close_m=_rebound(tr, "seat", fc),
+            impact_velocity_open_m_s=true.v_impact_pole_m_s,
+            impact_velocity_close_m_s=true.v_impact_seat_m_s,
+            rebound_open_m=true.rebound_pole_m, rebound_close_m=true.rebound_seat_m,
             coil_temp_true_C=float(tr.operating_point.coil_temp_C))
 
 
@@ -527,19 +526,3 @@ def _reason(name: str) -> ReinitReason:
     except KeyError:
         return ReinitReason.FAULT
 
-
-def _rebound(tr: Trace, stop: str, im: Impact | None) -> float:
-    """Largest excursion [m] away from ``stop`` after its first impact
-    ``im`` in that phase (pole: until switch-off; seat: until the end of the
-    record); 0 without an impact (a soft landing that sticks)."""
-    if im is None:
-        return 0.0
-    # The samples after the impact (and before switch-off) as an index range:
-    # the time axis increases.
-    a = int(np.searchsorted(tr.t_s, im.t_s, side="right"))
-    if stop == "pole":
-        b = int(np.searchsorted(tr.t_s, tr.t_off_s, side="left"))
-        # stroke - min(lift) is max(stroke - lift) exactly (rounding is
-        # monotone), without the temporary array.
-        return float(tr.stroke_m - tr.lift_m[a:b].min()) if b > a else 0.0
-    return float(tr.lift_m[a:].max()) if a < tr.t_s.size else 0.0

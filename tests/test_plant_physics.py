@@ -220,3 +220,31 @@ def test_switch_off_as_the_needle_leaves_the_seat_terminates():
                         DrivePattern(t_inj_s=0.00096, t_record_after_off_s=1e-5),
                         effects=(make_effect("lift_dependent_gas_force", 0.45666723183879016),))
     assert np.all(np.isfinite(tr.lift_m)) and tr.t_s[-1] > 0.96e-3
+
+
+@pytest.mark.parametrize("pattern", [DrivePattern(), DrivePattern().with_brakes(1.2e-3, 0.2e-3, 0.5e-3, 0.3e-3),
+                                     DrivePattern(t_inj_s=0.2e-3)], ids=["no-brake", "brakes", "short"])
+def test_the_compiled_trace_summary_is_the_python_definition(pattern):
+    """``Trace.summary`` (one compiled call per cylinder and cycle in the ECU)
+    gives the energies of ``bouncing_energy``, the first-impact speeds of
+    ``first_impact`` and the rebound as numpy computes it."""
+    tr = simulate_event(PARAMS, OperatingPoint(), pattern)
+    got = tr.summary()
+
+    def rebound(stop):
+        im = tr.first_impact(stop)
+        if im is None:
+            return 0.0
+        after = tr.t_s > im.t_s
+        if stop == "pole":
+            sel = after & (tr.t_s < tr.t_off_s)
+            return float(np.max(tr.stroke_m - tr.lift_m[sel])) if sel.any() else 0.0
+        return float(np.max(tr.lift_m[after])) if after.any() else 0.0
+
+    def speed(stop):
+        im = tr.first_impact(stop)
+        return abs(im.v_before_m_s) if im is not None else 0.0
+
+    assert got.w_pole == tr.bouncing_energy("pole") and got.w_seat == tr.bouncing_energy("seat")
+    assert (got.v_impact_pole_m_s, got.v_impact_seat_m_s) == (speed("pole"), speed("seat"))
+    assert (got.rebound_pole_m, got.rebound_seat_m) == (rebound("pole"), rebound("seat"))

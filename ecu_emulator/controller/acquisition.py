@@ -288,7 +288,7 @@ class Acquisition:
                                                   trace.t_s.size)
         edges, _ = trace.pattern.edges()
         return SampledEvent(t_s=trace.t_s.copy(), u_coil_V=u, i_coil_A=i, u_supply_V=us,
-                            t_inj_s=trace.pattern.t_inj_s, edges_s=tuple(float(e) for e in edges),
+                            t_inj_s=trace.pattern.t_inj_s, edges_s=tuple(edges.tolist()),
                             u_coil_zero_V=u0, i_coil_zero_A=i0)
 
     def read_gas_pressure_bar(self, p_true_bar: float, n_avg: int = 16) -> float:

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 
 from . import _kernel as k
+from . import _trace_kernel as _tk
 from .drive import DrivePattern
 from .effects import Effect
 from .energy import EnergyWindow, bouncing_energy
@@ -84,6 +85,29 @@ class Trace:
         """Eq. 15 from the true lift, dimensionless (see energy.py)."""
         return bouncing_energy(self.t_s, self.lift_m, self.stroke_m, self.t_off_s, stop,
                                window or EnergyWindow())
+
+    def summary(self, window: EnergyWindow | None = None) -> "TraceSummary":
+        """Both stops' Eq. 15 energy, first-impact speed and rebound in one
+        compiled call (what the ECU reports of the true needle each cycle)."""
+        w = window or EnergyWindow()
+        return TraceSummary(*_tk.trace_summary_kernel(
+            self.t_s, self.lift_m, self.stroke_m, self.t_off_s, self.impact_table,
+            w.t_window_s, w.t_deadline_open_s, w.t_deadline_close_s, w.arrival_tolerance).tolist())
+
+
+class TraceSummary(NamedTuple):
+    """:meth:`Trace.summary`: per stop the Eq. 15 energy [-]
+    (``bouncing_energy``), the speed before its first impact in its phase
+    [m/s] (``abs(first_impact(stop).v_before_m_s)``, 0 without one) and the
+    largest rebound after that impact [m] (pole: until switch-off, seat:
+    until the end of the record; 0 without an impact)."""
+
+    w_pole: float
+    w_seat: float
+    v_impact_pole_m_s: float
+    v_impact_seat_m_s: float
+    rebound_pole_m: float
+    rebound_seat_m: float
 
 
 def _impact(row: list[float]) -> Impact:
