@@ -22,8 +22,8 @@ is loaded before the clock starts), and reports:
   operating point and the measured parallel efficiency (speedup / 2).
 
 Usage: ``scripts/bench_fleet.py [--out FILE.json] [--injectors N] [--cycles K]``
-(the default, 8 injectors x 3 points x 30 cycles, takes a few minutes on a
-2-core machine).
+(the default, 16 injectors x 3 points x 30 cycles, takes about two minutes on
+a quiet 2-core machine).
 """
 
 from __future__ import annotations
@@ -55,9 +55,10 @@ def _warm(_: int = 0) -> float:
 
 def time_step() -> float:
     """ms per cylinder-cycle of ``Ecu.step()``: ``scripts/bench_step.py``'s
-    measurement (the default ECU, 50 warm-up cycles, median over 3 x 200
-    cycles), so that both benchmarks report one number."""
-    return measure(cycles=200, warmup=50, repeats=3, seed=0)["ms_per_cylinder_cycle"]["median"]
+    measurement and verdict (the default ECU, 50 warm-up cycles, the median of
+    5 repeats' medians over 200 cycles each), so both report one number."""
+    return measure(cycles=200, warmup=50, repeats=5, seed=0)["ms_per_cylinder_cycle"][
+        "median_of_repeats"]
 
 
 def time_parts(spec: FleetSpec) -> dict:
@@ -93,7 +94,9 @@ def run_on(workers: int, tasks: list) -> tuple[list, float, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, help="write the results as JSON here")
-    ap.add_argument("--injectors", type=int, default=8)
+    ap.add_argument("--injectors", type=int, default=16,
+                    help="injectors in the fleet (default 16: with fewer, the last task on one "
+                         "worker while the other idles weighs on the speedup)")
     ap.add_argument("--cycles", type=int, default=30, help="cycles per operating point")
     ns = ap.parse_args(argv)
     if ns.injectors < 1 or ns.cycles < 1:

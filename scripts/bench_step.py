@@ -7,11 +7,12 @@ optimisers' first iterations), then times ``--cycles`` cycles, ``--repeats``
 times, and prints per four-cylinder cycle and per cylinder-cycle the median
 and the 90th percentile of the wall time, and the split into the plant
 (the ``simulate_batch`` call: compiled integrator and its packing) and the
-controller (everything else in ``step``). The CPU time of the whole step
+controller (everything else in ``step``); the target is judged on the
+median over the repeats of each repeat's median. The CPU time of the whole step
 (all threads of this process) is reported too: on a loaded machine it is
 the steadier number; numba's waiting worker threads count in it.
 
-    scripts/bench_step.py [--cycles 500] [--warmup 50] [--repeats 3] [--seed 0]
+    scripts/bench_step.py [--cycles 500] [--warmup 50] [--repeats 5] [--seed 0]
                           [--threads N] [--out FILE.json]
 
 Pin it to cores when other work runs, e.g. ``taskset -c 0,1
@@ -68,8 +69,9 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
     timer = _PlantTimer(ecu_module.simulate_batch)
     ecu_module.simulate_batch = timer
     try:
-        total_ms, plant_ms, cpu_ms = [], [], []
+        total_ms, plant_ms, cpu_ms, repeat_medians = [], [], [], []
         for _ in range(repeats):
+            first = len(total_ms)
             ecu = Ecu(seed=seed)
             for _ in range(warmup):
                 ecu.step()
@@ -81,6 +83,7 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
                 total_ms.append(1e3 * (t1 - t0))
                 plant_ms.append(1e3 * timer.s)
                 cpu_ms.append(1e3 * (c1 - c0))
+            repeat_medians.append(statistics.median(total_ms[first:]))
         n_cyl = ecu.n_cylinders
     finally:
         ecu_module.simulate_batch = timer.inner
@@ -90,6 +93,12 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
         return {"median": statistics.median(values) / per, "p90": _percentile(values, 90) / per}
 
     per_cyl = stats(total_ms, n_cyl)
+    # The target is judged on the median over the repeats of each repeat's
+    # median: an episode in which the host takes the CPU away (steal time,
+    # seen here at up to 6 % of a run) then moves a minority of repeats,
+    # not the verdict.
+    per_cyl["median_of_repeats"] = statistics.median(repeat_medians) / n_cyl
+    per_cyl["repeat_medians"] = [m / n_cyl for m in repeat_medians]
     return {
         "scenario": f"Ecu(seed={seed}) default: 3000 rpm, closed loop 2-D, noise and scatter",
         "n_cylinders": n_cyl, "cycles": cycles, "warmup": warmup, "repeats": repeats,
@@ -97,7 +106,7 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
         "plant_ms_per_cycle": stats(plant_ms), "controller_ms_per_cycle": stats(ctrl_ms),
         "cpu_ms_per_cycle": stats(cpu_ms),
         "target_ms_per_cylinder_cycle": TARGET_MS_PER_CYLINDER_CYCLE,
-        "meets_target": per_cyl["median"] <= TARGET_MS_PER_CYLINDER_CYCLE,
+        "meets_target": per_cyl["median_of_repeats"] <= TARGET_MS_PER_CYLINDER_CYCLE,
         "numba_threads": numba.get_num_threads(),
         "load_average_1min": os.getloadavg()[0], "cpu_count": os.cpu_count(),
         "affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
@@ -119,7 +128,10 @@ def _print(res: dict) -> None:
         t.add_row(label, f"{res[key]['median']:.3f}", f"{res[key]['p90']:.3f}")
     Console().print(t)
     verdict = "meets" if res["meets_target"] else "misses"
-    print(f"median {res['ms_per_cylinder_cycle']['median']:.3f} ms per cylinder-cycle "
+    per = res["ms_per_cylinder_cycle"]
+    print("per-repeat medians [ms per cylinder-cycle]: " +
+          ", ".join(f"{m:.3f}" for m in per["repeat_medians"]))
+    print(f"median of the repeats {per['median_of_repeats']:.3f} ms per cylinder-cycle "
           f"{verdict} the target of {res['target_ms_per_cylinder_cycle']} ms")
 
 
@@ -127,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=500)
     ap.add_argument("--warmup", type=int, default=50)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None,
                     help="numba threads for the plant (default: numba's, all cores)")

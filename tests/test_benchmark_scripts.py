@@ -23,7 +23,9 @@ def test_bench_step_writes_its_table_and_json(tmp_path):
     per_cycle = res["ms_per_cycle"]["median"]
     assert per_cycle > 0 and res["plant_ms_per_cycle"]["median"] < per_cycle
     assert abs(res["ms_per_cylinder_cycle"]["median"] * 4 - per_cycle) <= 1e-9 * per_cycle
-    assert res["meets_target"] is (res["ms_per_cylinder_cycle"]["median"] <= 0.6)
+    per = res["ms_per_cylinder_cycle"]
+    assert len(per["repeat_medians"]) == 1 and per["median_of_repeats"] == per["repeat_medians"][0]
+    assert res["meets_target"] is (per["median_of_repeats"] <= 0.6)
 
 
 def test_bench_step_refuses_bad_counts():
