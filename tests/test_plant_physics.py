@@ -226,13 +226,20 @@ def test_switch_off_as_the_needle_leaves_the_seat_terminates():
                                      DrivePattern(t_inj_s=0.2e-3)], ids=["no-brake", "brakes", "short"])
 def test_the_compiled_trace_summary_is_the_python_definition(pattern):
     """``Trace.summary`` (one compiled call per cylinder and cycle in the ECU)
-    gives the energies of ``bouncing_energy``, the first-impact speeds of
-    ``first_impact`` and the rebound as numpy computes it."""
+    gives the energies of ``bouncing_energy``, the speed before the first
+    impact of each phase (found here in ``Trace.impacts``, as does
+    ``first_impact``) and the rebound as numpy computes it."""
     tr = simulate_event(PARAMS, OperatingPoint(), pattern)
     got = tr.summary()
 
+    def first(stop):        # from all impacts, in time order
+        t_min = 0.0 if stop == "pole" else tr.t_off_s
+        return next((im for im in tr.impacts if im.stop == stop and im.t_s >= t_min), None)
+
+    assert tr.first_impact("pole") == first("pole") and tr.first_impact("seat") == first("seat")
+
     def rebound(stop):
-        im = tr.first_impact(stop)
+        im = first(stop)
         if im is None:
             return 0.0
         after = tr.t_s > im.t_s
@@ -242,7 +249,7 @@ def test_the_compiled_trace_summary_is_the_python_definition(pattern):
         return float(np.max(tr.lift_m[after])) if after.any() else 0.0
 
     def speed(stop):
-        im = tr.first_impact(stop)
+        im = first(stop)
         return abs(im.v_before_m_s) if im is not None else 0.0
 
     assert got.w_pole == tr.bouncing_energy("pole") and got.w_seat == tr.bouncing_energy("seat")

@@ -214,13 +214,16 @@ def test_decision_is_immutable():
         d.reinit = False
 
 
-@pytest.mark.parametrize("speeds", [(None, None), (3000.0, None), (None, 2500.0), (3000.0, 2500.0)])
-def test_the_written_out_deltas_are_the_generic_ones(speeds):
-    """``FuzzySupervisor._deltas`` (the per-cycle fast path) gives every
-    variable's change in ``Variable`` order, as ``_delta`` does one by one."""
+@pytest.mark.parametrize("speeds, dn", [((None, None), None), ((3000.0, None), None),
+                                        ((None, 2500.0), None), ((3000.0, 2500.0), 500.0)])
+def test_the_deltas_are_the_signed_changes_in_variable_order(speeds, dn):
+    """``FuzzySupervisor._deltas`` (the per-cycle fast path): every
+    variable's change since the reference, in ``Variable`` order; the engine
+    speed only where both sides have one."""
     from ecu_emulator.controller.supervisor import SupervisorInput, Variable
-    x = SupervisorInput(13.1, 7.9, 330.0, speeds[0])
-    ref = SupervisorInput(12.0, 8.2, 301.5, speeds[1])
+    x = SupervisorInput(13.25, 7.75, 330.0, speeds[0])
+    ref = SupervisorInput(12.0, 8.25, 301.5, speeds[1])
     got = FuzzySupervisor._deltas(x, ref)
     assert list(got) == list(Variable)
-    assert got == {v: FuzzySupervisor._delta(x, ref, v) for v in Variable}
+    assert got == {Variable.SUPPLY_VOLTAGE: 1.25, Variable.GAS_PRESSURE: -0.5,
+                   Variable.COIL_TEMPERATURE: 28.5, Variable.ENGINE_SPEED: dn}

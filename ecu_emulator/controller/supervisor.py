@@ -420,29 +420,29 @@ class FuzzySupervisor:
         return ch.filtered
 
     @staticmethod
-    def _delta(x: SupervisorInput, ref: SupervisorInput, v: Variable) -> float | None:
-        a, b = x.value(v), ref.value(v)
-        return None if (a is None or b is None) else a - b
-
-    @staticmethod
     def _deltas(x: SupervisorInput, ref: SupervisorInput) -> dict[Variable, float | None]:
-        """``{v: _delta(x, ref, v) for v in Variable}``, in that order, written
-        out (it runs per cylinder and cycle; the generic form costs more
-        than the inference)."""
-        n, n_ref = x.engine_speed_rpm, ref.engine_speed_rpm
+        """Signed change of every variable since ``ref``, in ``Variable``
+        order; None where either side does not supervise it (the engine
+        speed). Written out: it runs per cylinder and cycle, and a loop over
+        the enum with ``getattr`` cost more than the inference."""
         return {Variable.SUPPLY_VOLTAGE: x.u_supply_V - ref.u_supply_V,
                 Variable.GAS_PRESSURE: x.p_gas_bar - ref.p_gas_bar,
                 Variable.COIL_TEMPERATURE: x.coil_temp_K - ref.coil_temp_K,
-                Variable.ENGINE_SPEED: None if n is None or n_ref is None else n - n_ref}
+                Variable.ENGINE_SPEED: FuzzySupervisor._speed_delta(x, ref)}
+
+    @staticmethod
+    def _speed_delta(x: SupervisorInput, ref: SupervisorInput) -> float | None:
+        """Engine-speed change [rpm]; None unless both sides have a speed."""
+        n, n_ref = x.engine_speed_rpm, ref.engine_speed_rpm
+        return None if n is None or n_ref is None else n - n_ref
 
     def _record(self, channel: int, reinit: bool, reason: str, degree: float, dominant: str,
                 x: SupervisorInput, ref: SupervisorInput,
                 strengths: tuple[float, float, float], t_s: float | None) -> Decision:
-        dn = self._delta(x, ref, Variable.ENGINE_SPEED)
         d = Decision(seq=self._next_seq(), channel=channel, reinit=reinit, reason=reason,
                      degree=float(degree), dominant=dominant,
                      du_V=x.u_supply_V - ref.u_supply_V, dp_bar=x.p_gas_bar - ref.p_gas_bar,
-                     dT_K=x.coil_temp_K - ref.coil_temp_K, dn_rpm=dn,
+                     dT_K=x.coil_temp_K - ref.coil_temp_K, dn_rpm=self._speed_delta(x, ref),
                      strengths=(float(strengths[0]), float(strengths[1]), float(strengths[2])),
                      cycles_since_reinit=self._channels[channel].cycles, t_s=t_s)
         self._log.append(d)

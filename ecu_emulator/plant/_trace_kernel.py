@@ -4,10 +4,10 @@
 of a plant trace: the Eq. 15 energy at both stops (``bouncing_energy_kernel``,
 the same numbers), the speed before the first impact at each stop in its
 phase (pole: from switch-on, seat: from switch-off; the first matching row of
-the impact table, as ``Trace.first_impact``) and the largest rebound after it
-(pole: until switch-off, seat: until the end of the record; as
-``ecu._rebound``). Its Python equivalent cost some 30 us per cylinder and
-cycle in small numpy calls.
+the impact table, :func:`first_impact_row`, which ``Trace.first_impact`` uses
+too) and the largest rebound after it (pole: until switch-off, seat: until the
+end of the record). In small numpy calls the same cost some 30 us per
+cylinder and cycle.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from ._numpy_exact import first_above, first_at_or_above
 
 
 @njit(cache=True)
-def _first_impact_row(impact_table, at_pole, t_min):
+def first_impact_row(impact_table, at_pole, t_min):
     """Index of the first impact row at the pole (``at_pole``) or the seat
     at or after ``t_min`` [s]; -1 when there is none."""
     for r in range(impact_table.shape[0]):
@@ -68,7 +68,7 @@ def trace_summary_kernel(t, lift, stroke, t_off, impact_table, t_window, t_deadl
                                     t_deadline_close, arrival_tolerance)
     for s in range(2):
         at_pole = s == 0
-        r = _first_impact_row(impact_table, at_pole, 0.0 if at_pole else t_off)
+        r = first_impact_row(impact_table, at_pole, 0.0 if at_pole else t_off)
         if r >= 0:
             out[2 + s] = abs(impact_table[r, 1])
             out[4 + s] = _rebound(t, lift, stroke, t_off, impact_table[r, 0], at_pole)

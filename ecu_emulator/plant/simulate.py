@@ -72,14 +72,11 @@ class Trace:
 
     def first_impact(self, stop: str) -> Impact | None:
         """First impact at ``stop`` in its phase (pole: opening, seat: after switch-off)."""
-        t_min = 0.0 if stop == "pole" else self.t_off_s
         if stop not in ("pole", "seat"):
             return None
         at_pole = stop == "pole"
-        for row in self.impact_table.tolist():
-            if (row[3] > 0) is at_pole and row[0] >= t_min:
-                return _impact(row)
-        return None
+        r = _tk.first_impact_row(self.impact_table, at_pole, 0.0 if at_pole else self.t_off_s)
+        return _impact(self.impact_table[r].tolist()) if r >= 0 else None
 
     def bouncing_energy(self, stop: str, window: EnergyWindow | None = None) -> float:
         """Eq. 15 from the true lift, dimensionless (see energy.py)."""

@@ -47,6 +47,9 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator, Sequence
@@ -207,8 +210,6 @@ def _sigint_ignored_by_children() -> Iterator[None]:
     inherit the ignored disposition (across exec; CPython then installs no
     KeyboardInterrupt handler in them). Only in the main thread (where Python
     handles signals); elsewhere a no-op."""
-    import signal
-    import threading
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -272,7 +273,6 @@ def _progress(enabled: bool, total: int, label: str) -> Iterator[Callable[[], No
 
 def _plain_progress(total: int, label: str) -> Callable[[], None]:
     """``advance()`` printing ``LABEL: D of N done`` lines (first, every 1 %, last)."""
-    import sys
     step = max(1, total // 100)
     done = 0
 
