@@ -2,10 +2,8 @@
 
 ``Ecu.step()`` is one engine cycle (paper section 6, Fig. 11: one
 measurement per cycle, 25 Hz at 3000 rpm): every cylinder fires once in
-firing order, the four plant events are integrated (on a background thread
-beside the controller when a second core is there, ``plant/ahead.py``; else
-in one ``simulate_batch`` call), the acquisition samples them in firing
-order as they come, each cylinder's controller reconstructs
+firing order, the four plant events run in ONE ``simulate_batch`` call (both
+cores), the acquisition samples them, each cylinder's controller reconstructs
 the needle position, computes its two Eq. 16 energies and tells its two DFP
 optimisers (the paper's eight concurrent optimisations), and the fuzzy
 supervisor decides on reinitialisations from the measured operating point.
@@ -39,8 +37,7 @@ from .controller.supervisor import Decision, FuzzySupervisor, SupervisorConfig, 
 from .ecu_types import (ControlMode, CycleReport, CylinderReport, EcuStatus,
                         OperatingPointCommand, PulsePatternUs, ReinitReason)
 from .plant import (BrakePulse, DrivePattern, Effect, InjectorParameters, OperatingPoint, Trace,
-                    default_injector)
-from .plant import ahead as plant_ahead
+                    default_injector, simulate_batch)
 
 __all__ = ["Ecu", "EcuConfig", "ScatterSpec", "ThermalModel", "OPERATING_RANGES"]
 
@@ -134,10 +131,6 @@ class EcuConfig:
     - ``effects``: plant effects beyond the paper (a "truth" plant).
     - ``temperature_bias_C``: a deliberate error of every Eq. 14 estimate
       (observer-robustness studies).
-    - ``plant_ahead``: integrate the plant's events on a background thread
-      while the controllers measure the earlier ones (``plant/ahead.py``;
-      the same numbers); None = when numba may use more than one thread
-      (not on a study's one-core worker, nor under NUMBA_NUM_THREADS=1).
     """
 
     n_cylinders: int = 4
@@ -157,7 +150,6 @@ class EcuConfig:
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     effects: tuple[Effect, ...] = ()
     temperature_bias_C: float = 0.0
-    plant_ahead: bool | None = None
 
     def __post_init__(self) -> None:
         if self.n_cylinders < 1:
@@ -404,10 +396,8 @@ class Ecu:
         reinitialisation; on a significant change the optimisers restart
         from the table BEFORE this injection, so the first event at a new
         operating point already fires the table's pattern for it. Then the
-        plant integrates the four events (ahead, on its own thread, while
-        the controllers measure the earlier ones: ``EcuConfig.plant_ahead``;
-        the same numbers either way), each is sampled, and each controller
-        measures and tells its optimisers.
+        four events run in one ``simulate_batch`` call, are sampled, and
+        each controller measures and tells its optimisers.
         """
         order = [c - 1 for c in self.firing_order]
         decisions = list(self._pending)
@@ -436,12 +426,12 @@ class Ecu:
                                      f"dT {d.dT_K:+.1f} K)")
         patterns = {i: self.controllers[i].next_pattern() for i in order}
         drive = [self.drive_pattern(patterns[i]) for i in order]
-        traces = plant_ahead.traces([self.plants[i] for i in order], ops, drive,
-                                    effects=self.config.effects,
-                                    background=self._plant_in_background())
+        traces = simulate_batch([self.plants[i] for i in order], ops, drive,
+                                effects=self.config.effects)
         reports = []
         u_meas_all = []
-        for k, (i, tr) in enumerate(zip(order, traces, strict=True)):
+        for k, i in enumerate(order):
+            tr = traces[k]
             ctrl = self.controllers[i]
             event = self.acquisition.sample_event(i, tr)
             m = ctrl.measure(event, p_meas[k])
@@ -461,11 +451,6 @@ class Ecu:
         return report
 
     # -------------------------------------------------------------- helpers
-
-    def _plant_in_background(self) -> bool:
-        # EcuConfig.plant_ahead; None: when a second core is there to use.
-        ahead = self.config.plant_ahead
-        return plant_ahead.worthwhile() if ahead is None else ahead
 
     def _index(self, cylinder: int) -> int:
         if isinstance(cylinder, bool) or not isinstance(cylinder, (int, np.integer)) or \

@@ -5,21 +5,16 @@ Steps ``Ecu(seed=--seed)`` in the default scenario (3000 rpm, closed loop
 2-D, noise and scatter on) for ``--warmup`` cycles (JIT caches, the
 optimisers' first iterations), then times ``--cycles`` cycles, ``--repeats``
 times, and prints per four-cylinder cycle and per cylinder-cycle the median
-and the 90th percentile of the wall time; the target is judged on the
-median over the repeats of each repeat's median. The split: the plant's
-integration (``simulate_event`` per event on the plant's background thread
-when the plant runs ahead, else the ``simulate_batch`` call), the time the
-stepping thread spends waiting for the plant (or running it, inline), and
-the controller (the step minus that wait). The CPU time of the whole step
-(all threads of this process) is reported too: with the plant ahead it is
-the sum of both threads' work (a study's one-core worker pays that), and
-numba's waiting worker threads count in it.
+and the 90th percentile of the wall time, and the split into the plant
+(the ``simulate_batch`` call: compiled integrator and its packing) and the
+controller (everything else in ``step``); the target is judged on the
+median over the repeats of each repeat's median. The CPU time of the whole step
+(all threads of this process) is reported too: on a loaded machine it is
+the steadier number; numba's waiting worker threads count in it.
 
     scripts/bench_step.py [--cycles 500] [--warmup 50] [--repeats 5] [--seed 0]
-                          [--threads N] [--plant auto|ahead|inline] [--out FILE.json]
+                          [--threads N] [--out FILE.json]
 
-``--plant``: ``EcuConfig.plant_ahead`` (auto: ahead when numba may use
-more than one thread, i.e. not with ``--threads 1``).
 Pin it to cores when other work runs, e.g. ``taskset -c 0,1
 .venv/bin/python scripts/bench_step.py``. Exit codes: 0 measured (whether
 or not the target is met: ``meets_target`` says), 2 usage.
@@ -44,88 +39,55 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from ecu_emulator.ecu import Ecu, EcuConfig  # noqa: E402
-from ecu_emulator.plant import ahead as plant_ahead  # noqa: E402
+from ecu_emulator import ecu as ecu_module  # noqa: E402
+from ecu_emulator.ecu import Ecu  # noqa: E402
 
 TARGET_MS_PER_CYLINDER_CYCLE = 0.6
 
 
 class _PlantTimer:
-    """Adds up the wall time of the plant's integration (``simulate_event``
-    on the plant's background thread, ``simulate_batch`` inline) and the
-    time the stepping thread spends in ``ahead.traces``: running the plant
-    inline, or waiting for the background thread's next trace."""
+    """Wraps the Ecu module's ``simulate_batch`` and adds up its wall time."""
 
-    def __init__(self) -> None:
-        self.inner = (plant_ahead.simulate_event, plant_ahead.simulate_batch, plant_ahead.traces)
-        self.plant_s = 0.0
-        self.wait_s = 0.0
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.s = 0.0
 
-    def _timed(self, fn):
-        def call(*args, **kwargs):
-            t0 = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.plant_s += time.perf_counter() - t0
-        return call
-
-    def _waited(self, fn):
-        def gen(*args, **kwargs):
-            t0 = time.perf_counter()
-            it = fn(*args, **kwargs)
-            while True:
-                try:
-                    tr = next(it)
-                except StopIteration:
-                    self.wait_s += time.perf_counter() - t0
-                    return
-                self.wait_s += time.perf_counter() - t0
-                yield tr
-                t0 = time.perf_counter()
-        return gen
-
-    def __enter__(self) -> "_PlantTimer":
-        event, batch, traces = self.inner
-        plant_ahead.simulate_event = self._timed(event)
-        plant_ahead.simulate_batch = self._timed(batch)
-        plant_ahead.traces = self._waited(traces)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        plant_ahead.simulate_event, plant_ahead.simulate_batch, plant_ahead.traces = self.inner
+    def __call__(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return self.inner(*args, **kwargs)
+        finally:
+            self.s += time.perf_counter() - t0
 
 
 def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
 
 
-def measure(cycles: int, warmup: int, repeats: int, seed: int,
-            plant_ahead_mode: bool | None = None) -> dict:
-    """Per-cycle wall times [ms] of step (total, plant, waiting for the
-    plant, controller) and CPU time over all repeats; ``plant_ahead_mode``
-    is ``EcuConfig.plant_ahead`` (None: the default choice)."""
-    total_ms, plant_ms, wait_ms, cpu_ms, repeat_medians = [], [], [], [], []
-    config = EcuConfig(plant_ahead=plant_ahead_mode)
-    with _PlantTimer() as timer:
+def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
+    """Per-cycle wall times [ms] of step (total and plant) over all repeats."""
+    timer = _PlantTimer(ecu_module.simulate_batch)
+    ecu_module.simulate_batch = timer
+    try:
+        total_ms, plant_ms, cpu_ms, repeat_medians = [], [], [], []
         for _ in range(repeats):
             first = len(total_ms)
-            ecu = Ecu(config, seed=seed)
+            ecu = Ecu(seed=seed)
             for _ in range(warmup):
                 ecu.step()
             for _ in range(cycles):
-                timer.plant_s = timer.wait_s = 0.0
+                timer.s = 0.0
                 c0, t0 = time.process_time(), time.perf_counter()
                 ecu.step()
                 t1, c1 = time.perf_counter(), time.process_time()
                 total_ms.append(1e3 * (t1 - t0))
-                plant_ms.append(1e3 * timer.plant_s)
-                wait_ms.append(1e3 * timer.wait_s)
+                plant_ms.append(1e3 * timer.s)
                 cpu_ms.append(1e3 * (c1 - c0))
             repeat_medians.append(statistics.median(total_ms[first:]))
         n_cyl = ecu.n_cylinders
-        ahead = ecu._plant_in_background()
-    ctrl_ms = [t - w for t, w in zip(total_ms, wait_ms)]
+    finally:
+        ecu_module.simulate_batch = timer.inner
+    ctrl_ms = [t - p for t, p in zip(total_ms, plant_ms)]
 
     def stats(values: list[float], per: int = 1) -> dict:
         return {"median": statistics.median(values) / per, "p90": _percentile(values, 90) / per}
@@ -141,9 +103,7 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int,
         "scenario": f"Ecu(seed={seed}) default: 3000 rpm, closed loop 2-D, noise and scatter",
         "n_cylinders": n_cyl, "cycles": cycles, "warmup": warmup, "repeats": repeats,
         "ms_per_cycle": stats(total_ms), "ms_per_cylinder_cycle": per_cyl,
-        "plant_ahead": ahead,
-        "plant_ms_per_cycle": stats(plant_ms), "plant_wait_ms_per_cycle": stats(wait_ms),
-        "controller_ms_per_cycle": stats(ctrl_ms),
+        "plant_ms_per_cycle": stats(plant_ms), "controller_ms_per_cycle": stats(ctrl_ms),
         "cpu_ms_per_cycle": stats(cpu_ms),
         "target_ms_per_cylinder_cycle": TARGET_MS_PER_CYLINDER_CYCLE,
         "meets_target": per_cyl["median_of_repeats"] <= TARGET_MS_PER_CYLINDER_CYCLE,
@@ -156,16 +116,14 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int,
 
 def _print(res: dict) -> None:
     t = Table(title=f"Ecu.step, {res['cycles']} cycles x {res['repeats']} after "
-                    f"{res['warmup']} warm-up (plant {'ahead' if res['plant_ahead'] else 'inline'}, "
-                    f"{res['numba_threads']} numba threads, "
+                    f"{res['warmup']} warm-up ({res['numba_threads']} numba threads, "
                     f"load {res['load_average_1min']:.1f} on {res['cpu_count']} CPUs)")
     for col in ("", "median [ms]", "p90 [ms]"):
         t.add_column(col, justify="right")
     for label, key in (("per four-cylinder cycle", "ms_per_cycle"),
                        ("per cylinder-cycle", "ms_per_cylinder_cycle"),
-                       ("  plant integration per cycle (its thread)", "plant_ms_per_cycle"),
-                       ("  step waiting for / running the plant", "plant_wait_ms_per_cycle"),
-                       ("  controller per cycle (step minus that)", "controller_ms_per_cycle"),
+                       ("  plant (simulate_batch) per cycle", "plant_ms_per_cycle"),
+                       ("  controller per cycle", "controller_ms_per_cycle"),
                        ("CPU time per cycle (all threads)", "cpu_ms_per_cycle")):
         t.add_row(label, f"{res[key]['median']:.3f}", f"{res[key]['p90']:.3f}")
     Console().print(t)
@@ -185,10 +143,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None,
                     help="numba threads for the plant (default: numba's, all cores)")
-    ap.add_argument("--plant", choices=("auto", "ahead", "inline"), default="auto",
-                    help="EcuConfig.plant_ahead: the plant on its background thread beside the "
-                         "controller, in the stepping thread, or the default choice (ahead when "
-                         "numba may use more than one thread)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     if args.cycles < 1 or args.warmup < 1 or args.repeats < 1:
@@ -200,8 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
         numba.set_num_threads(args.threads)
-    mode = {"auto": None, "ahead": True, "inline": False}[args.plant]
-    res = measure(args.cycles, args.warmup, args.repeats, args.seed, mode)
+    res = measure(args.cycles, args.warmup, args.repeats, args.seed)
     res["command"] = " ".join(["scripts/bench_step.py", *(argv if argv is not None
                                                          else sys.argv[1:])])
     _print(res)

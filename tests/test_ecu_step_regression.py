@@ -5,13 +5,11 @@ an intended change of the controller's behaviour regenerate the references
 with ``.venv/bin/python scripts/record_ecu_reference.py`` (see its docstring).
 Floats must agree within rtol 1e-9 (floating-point rounding of a faster
 implementation), discrete fields (states, reasons, iterations, mode,
-manual flags) and decision strings exactly; with the plant inline and with
-the plant simulated ahead on its background thread (``EcuConfig.plant_ahead``).
+manual flags) and decision strings exactly.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
 import json
 import sys
@@ -43,21 +41,13 @@ def _first_difference(name: str, fields: tuple[str, ...], got: np.ndarray,
             f"{fields[k[-1]]}: got {got[k]!r}, recorded {want[k]!r}")
 
 
-def _with_plant_ahead(sc, ahead: bool):
-    """The scenario with the plant's events in the caller's thread (False)
-    or on the background thread beside the controller (True)."""
-    return dataclasses.replace(sc, config=lambda: dataclasses.replace(sc.config(),
-                                                                      plant_ahead=ahead))
-
-
-@pytest.mark.parametrize("plant_ahead", [False, True], ids=["plant_inline", "plant_ahead"])
 @pytest.mark.parametrize("scenario", ref.SCENARIOS, ids=lambda s: s.name)
-def test_step_matches_the_recorded_reference(scenario, plant_ahead):
+def test_step_matches_the_recorded_reference(scenario):
     path = ref.reference_path(scenario.name)
     assert path.exists(), f"{path} missing: run scripts/record_ecu_reference.py"
     with np.load(path) as z:
         want = {k: z[k] for k in z.files}
-    got = ref.run_scenario(_with_plant_ahead(scenario, plant_ahead))
+    got = ref.run_scenario(scenario)
     assert got["cyl_float"].shape == want["cyl_float"].shape
 
     def close(a, b):

@@ -327,9 +327,7 @@ def _hermite_crossing(x0, v0, x1, v1, h, level):
     return hi
 
 
-# nogil: the ECU runs events on a background thread while its controller's
-# Python measures the previous one (plant/ahead.py).
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def simulate_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt, dt_free,
                     dt_rest, out, impacts):
     """Integrate one event; fill ``out`` (n_samples x N_OUT) and ``impacts`` (t, v_in, v_out, stop).
