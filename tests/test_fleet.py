@@ -6,6 +6,7 @@ injectors, one operating point, 3 cycles, the --quick W_best search)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -136,7 +137,11 @@ def test_fleet_on_a_scheduler_and_worker_started_here(serial, tmp_path):
         log.close()
 
 
-def test_unreachable_scheduler_exit_3(tmp_path, capsys):
+def test_unreachable_scheduler_exit_3(tmp_path, capsys, monkeypatch):
+    # nothing listens on port 9: the connection is refused at once and dask
+    # retries it until its time-out, which need not be the CLI's default 10 s
+    from ecu_emulator.studies import engine
+    monkeypatch.setattr(engine, "EngineConfig", functools.partial(engine.EngineConfig, connect_timeout_s=1.0))
     rc = bench_main(["fleet", "--injectors", "1", "--scheduler", "tcp://127.0.0.1:9", "--quick",
                      "--no-progress", "--out", str(tmp_path / "x")])
     assert rc == 3
