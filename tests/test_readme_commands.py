@@ -366,12 +366,12 @@ def test_readme_has_command_blocks_and_every_command_has_a_family():
         [Block(2, (".venv/bin/x a", ".venv/bin/y"))]
 
 
-@pytest.mark.slow
 def _block_id(block: Block) -> str:
     first = re.sub(r"^(\.venv/bin/)?(python3? -m )?", "", block.commands[0])
     return f"README.md:{block.line}:" + "-".join(first.split()[:2])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("block", BLOCKS, ids=[_block_id(b) for b in BLOCKS])
 def test_readme_command_block_runs_as_written(block, tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
