@@ -1,9 +1,34 @@
 """Shared pytest fixtures and the run's set-up."""
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
+
+
+def _bytecode_cached_outside_the_tree() -> None:
+    """With ``PYTHONDONTWRITEBYTECODE`` set (this machine's environment sets it),
+    nothing is cached: pytest rewrites the asserts of every test module again in
+    each of its processes (controller and xdist workers) on every run, and every
+    child process (emulator, bench-tool, README commands) compiles the project's
+    modules again. Measured here: collection 6.3 s of CPU instead of 3.2 s, the
+    whole suite about 55 s more CPU (notes/s14b.md). The test run keeps what the
+    setting is there for, no ``__pycache__`` in the source tree, and caches
+    bytecode under ``.venv/pycache`` instead (``sys.pycache_prefix``, which
+    pytest's rewriter also follows; ``PYTHONPYCACHEPREFIX`` for the children).
+    A stale file there is never used: a ``.pyc`` is checked against its
+    source's mtime and size. numba's cache is not affected (it has its own)."""
+    if not sys.dont_write_bytecode or sys.pycache_prefix:
+        return
+    prefix = str(Path(__file__).resolve().parents[1] / ".venv" / "pycache")
+    sys.dont_write_bytecode = False
+    sys.pycache_prefix = prefix
+    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+    os.environ["PYTHONPYCACHEPREFIX"] = prefix
+
+
+_bytecode_cached_outside_the_tree()
 
 
 def pytest_configure(config):
