@@ -2,9 +2,11 @@
 ``can.logger`` records them from the emulator process over python-can-remote,
 and ``cantools decode`` decodes that log through the project's DBC."""
 
+import os
 import signal
 import subprocess
 import sys
+import tempfile
 import uuid
 from pathlib import Path
 
@@ -48,19 +50,29 @@ def test_can_logger_and_cantools_decode_read_the_emulator(tmp_path):
 
 def _tmux_screen(command: list[str], needles: tuple[str, ...], timeout_s: float = 60) -> str:
     """Run a curses tool in a detached tmux pane and return its screen once it shows
-    every one of ``needles`` (the tools fill their screens over several refreshes)."""
+    every one of ``needles`` (the tools fill their screens over several refreshes).
+
+    Each call has a tmux server of its own (``-S``, a socket in a temporary directory): on a shared server, killing
+    the last session makes the server exit, and a ``new-session`` arriving
+    meanwhile (the next call, or anyone else's tmux) fails with "server exited
+    unexpectedly" (seen once in a full run)."""
     session = f"t{uuid.uuid4().hex[:8]}"
-    subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "160", "-y", "50",
-                    " ".join(command)], check=True, timeout=30)
-    try:
-        def screen_if_complete():
-            screen = subprocess.run(["tmux", "capture-pane", "-p", "-t", session],
-                                    capture_output=True, text=True, timeout=30).stdout
-            return screen if all(n in screen for n in needles) else ""
-        return wait_until(screen_if_complete, timeout_s, f"a screen showing {needles}",
-                          interval_s=0.5)
-    finally:
-        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True, timeout=30)
+    with tempfile.TemporaryDirectory(prefix="tmux-") as sockets:
+        tmux = ["tmux", "-S", os.path.join(sockets, "server")]
+        subprocess.run([*tmux, "new-session", "-d", "-s", session, "-x", "160", "-y", "50",
+                        " ".join(command)], check=True, timeout=30)
+        try:
+            return _screen_showing(tmux, session, needles, timeout_s)
+        finally:
+            subprocess.run([*tmux, "kill-server"], capture_output=True, timeout=30)
+
+
+def _screen_showing(tmux: list[str], session: str, needles: tuple[str, ...], timeout_s: float) -> str:
+    def screen_if_complete():
+        screen = subprocess.run([*tmux, "capture-pane", "-p", "-t", session],
+                                capture_output=True, text=True, timeout=30).stdout
+        return screen if all(n in screen for n in needles) else ""
+    return wait_until(screen_if_complete, timeout_s, f"a screen showing {needles}", interval_s=0.5)
 
 
 def test_cantools_monitor_and_can_viewer_show_the_emulator():
