@@ -92,6 +92,35 @@ def test_workers_run_one_numba_thread(client):
     assert [o.value for o in res.outcomes] == [1, 1, 1, 1]
 
 
+def held_task(i: int) -> int:
+    """Runs until the test sets the Dask event ``release`` (at most 120 s)."""
+    from distributed import Event
+    Event("release").wait(timeout=120)
+    return i
+
+
+def test_a_worker_holds_only_the_task_it_runs(client):
+    """Worker saturation 1.0: with six tasks and two one-thread workers, each
+    worker processes one and four wait on the scheduler (Dask's default
+    would give each worker a second one behind the running one, which it
+    may still hold at the end while the other worker idles)."""
+    from distributed import Event
+    # submitted as run_study does: one graph
+    futures = client.map(held_task, range(6), key=[f"held-{i}" for i in range(6)], pure=False)
+    try:
+        def counts(dask_scheduler):
+            return (sorted(len(ws.processing) for ws in dask_scheduler.workers.values()),
+                    len(dask_scheduler.queued))
+        assert wait_for(lambda: client.run_on_scheduler(counts) == ([1, 1], 4), 60,
+                        "each worker running one task with four queued")
+        # and it stays so while they run (not a moment between hand-outs)
+        assert client.run_on_scheduler(counts) == ([1, 1], 4)
+    finally:
+        Event("release", client=client).set()
+    assert client.gather(futures) == list(range(6))
+    Event("release", client=client).clear()
+
+
 def thread_pools(_: int) -> tuple[int, int, int]:
     """(numba's configured threads, numba's threads for this task, the
     largest BLAS/OpenMP pool) as a task sees them."""

@@ -15,7 +15,7 @@ Specification:
   after the other (the serial reference path, no Dask); otherwise on a
   ``dask.distributed`` cluster: a ``LocalCluster`` started here (processes,
   one thread each, scheduler and workers bound to 127.0.0.1, no dashboard,
-  no statistical profiler), or a running scheduler given by address
+  no statistical profiler, one task at a time per worker), or a running scheduler given by address
   (``tcp://host:8786``, a cluster started with ``dask scheduler`` /
   ``dask worker`` or any deployment Dask supports). On a cluster every task
   runs on one core: numba's and the BLAS libraries' thread pools are
@@ -73,6 +73,16 @@ WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS
 #: environment variable: the Nanny hands its own configuration to the
 #: worker after the environment and would override it.
 WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+
+#: Dask configuration of the local scheduler: a single-threaded worker holds
+#: only the task it runs (saturation 1.0). Dask's default (1.1) rounds up to
+#: two tasks per one-thread worker, so near the end of a study a worker can
+#: sit idle while its neighbour still holds a queued task behind a running
+#: one; a study's tasks take seconds, the scheduler's round trip to hand the
+#: next one out milliseconds. A running cluster has its scheduler's own
+#: setting (``DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION=1.0`` for
+#: ``dask scheduler``, README).
+SCHEDULER_CONFIG = {"distributed.scheduler.worker-saturation": 1.0}
 
 
 class EngineError(RuntimeError):
@@ -175,6 +185,7 @@ def open_client(config: EngineConfig) -> Iterator[Any]:
     """A ``distributed.Client`` for ``config`` (not for the serial path):
     connected to ``config.scheduler``, or to a LocalCluster started here and
     closed on exit. EngineError when the scheduler cannot be reached."""
+    import dask
     from distributed import Client, LocalCluster
     if config.scheduler is not None:
         try:
@@ -187,7 +198,7 @@ def open_client(config: EngineConfig) -> Iterator[Any]:
         finally:
             client.close()
         return
-    with _sigint_ignored_by_children():
+    with _sigint_ignored_by_children(), dask.config.set(SCHEDULER_CONFIG):
         cluster = LocalCluster(n_workers=config.n_local_workers(), threads_per_worker=1,
                                processes=True, host="127.0.0.1", dashboard_address=None,
                                worker_dashboard_address=None, env=dict(WORKER_ENV),
@@ -332,8 +343,10 @@ def _run_dask(fn, tasks, name, progress, client, on_outcome) -> StudyResult:
                                          f"{client.scheduler.address})")
     keys = [f"{name}-{i}" for i in range(len(tasks))]
     index = {k: i for i, k in enumerate(keys)}
-    futures = [client.submit(_on_one_core, fn, arg, key=k, pure=False)
-               for k, arg in zip(keys, tasks)]
+    # One graph (map), not one submit per task: the scheduler then sees the
+    # whole study at once and queues it (SCHEDULER_CONFIG); tasks submitted
+    # one by one are handed out before the group looks big enough to queue.
+    futures = client.map(_on_one_core, [fn] * len(tasks), list(tasks), key=keys, pure=False)
     with _progress(progress, len(tasks), name) as advance:
         try:
             for fut in as_completed(futures):
