@@ -9,9 +9,12 @@ is loaded before the clock starts), and reports:
 
 * ``engine``: "dask.distributed <version>";
 * ``injectors``, ``wall_s`` per worker count (the study only, cluster
-  start-up in ``startup_s``);
-* ``identical``: the per-injector results on 1 and on 2 workers are equal;
-* ``speedup``: wall time on 1 worker / on 2 workers;
+  start-up in ``startup_s``; the median over ``--repeats`` pairs of runs,
+  every run in ``wall_s_runs``);
+* ``identical``: the per-injector results of every run, on 1 and on 2
+  workers, are equal;
+* ``speedup``: wall time on 1 worker / on 2 workers, the median of the
+  pairs' ratios (``speedups``; the pairs alternate which runs first);
 * ``ms_per_cylinder_cycle``: ``Ecu.step()`` of the default four-cylinder
   ECU timed in this process, per cylinder and engine cycle (the
   measurement of ``scripts/bench_step.py``);
@@ -21,9 +24,9 @@ is loaded before the clock starts), and reports:
   x 10 operating points in one hour at the measured cost per injector x
   operating point and the measured parallel efficiency (speedup / 2).
 
-Usage: ``scripts/bench_fleet.py [--out FILE.json] [--injectors N] [--cycles K]``
-(the default, 16 injectors x 3 points x 30 cycles, takes about two minutes on
-a quiet 2-core machine).
+Usage: ``scripts/bench_fleet.py [--out FILE.json] [--injectors N] [--cycles K]
+[--repeats R]`` (the default, 3 pairs of runs of 16 injectors x 3 points x 30
+cycles, takes about five minutes on a quiet 2-core machine).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -98,9 +102,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="injectors in the fleet (default 16: with fewer, the last task on one "
                          "worker while the other idles weighs on the speedup)")
     ap.add_argument("--cycles", type=int, default=30, help="cycles per operating point")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="pairs of runs on 1 and 2 workers (default 3; the speedup is the "
+                         "median of the pairs')")
     ns = ap.parse_args(argv)
-    if ns.injectors < 1 or ns.cycles < 1:
-        print("bench_fleet: --injectors and --cycles must be >= 1", file=sys.stderr)
+    if ns.injectors < 1 or ns.cycles < 1 or ns.repeats < 1:
+        print("bench_fleet: --injectors, --cycles and --repeats must be >= 1", file=sys.stderr)
         return 2
     if ns.out is not None and not ns.out.parent.is_dir():
         print(f"bench_fleet: cannot write {ns.out}: no directory {ns.out.parent}", file=sys.stderr)
@@ -111,12 +118,25 @@ def main(argv: list[str] | None = None) -> int:
     print("timing Ecu.step and one injector in this process ...", flush=True)
     ms_cyl = time_step()
     parts = time_parts(spec)
-    runs = {}
-    for w in (1, 2):
-        print(f"fleet of {ns.injectors} on {w} worker(s) ...", flush=True)
-        runs[w] = run_on(w, tasks)
-    wall = {w: r[1] for w, r in runs.items()}
-    speedup = wall[1] / wall[2]
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    startups: dict[int, list[float]] = {1: [], 2: []}
+    results: list[list] = []
+    speedups = []
+    for r in range(ns.repeats):
+        # Alternate the order (1, 2), (2, 1), ...: a drift of the host's speed
+        # over the run then moves the pairs' ratios both ways.
+        for w in ((1, 2) if r % 2 == 0 else (2, 1)):
+            print(f"repeat {r + 1} of {ns.repeats}: fleet of {ns.injectors} on {w} worker(s) ...",
+                  flush=True)
+            values, w_s, start_s = run_on(w, tasks)
+            walls[w].append(w_s)
+            startups[w].append(start_s)
+            results.append(values)
+        speedups.append(walls[1][-1] / walls[2][-1])
+    # The verdict on the median of the pairs' speedups (as bench_step judges on
+    # the median of its repeats): this host takes the CPU away in episodes.
+    speedup = statistics.median(speedups)
+    wall = {w: statistics.median(v) for w, v in walls.items()}
     per_injector = wall[1] / ns.injectors
     per_point = per_injector / parts["points"]
     efficiency = min(speedup / 2.0, 1.0)
@@ -124,10 +144,12 @@ def main(argv: list[str] | None = None) -> int:
     out = {
         "engine": engine_name(), "injectors": ns.injectors,
         "schedule": f"12 -> 13.5 -> 10 V, {ns.cycles} cycles each",
+        "repeats": ns.repeats,
         "wall_s": {str(w): wall[w] for w in wall},
-        "startup_s": {str(w): runs[w][2] for w in runs},
-        "identical": runs[1][0] == runs[2][0],
-        "speedup": speedup, "ms_per_cylinder_cycle": ms_cyl,
+        "wall_s_runs": {str(w): walls[w] for w in walls},
+        "startup_s": {str(w): statistics.median(startups[w]) for w in startups},
+        "identical": all(v == results[0] for v in results),
+        "speedup": speedup, "speedups": speedups, "ms_per_cylinder_cycle": ms_cyl,
         "cost": {"core_s_per_injector": per_injector,
                  "core_s_per_injector_point": per_point, **parts},
         "estimate_10k_x_10_in_1h": {
@@ -141,9 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     for col in ("measure", "value"):
         t.add_column(col)
     for w in wall:
-        t.add_row(f"wall, {w} worker(s)", f"{wall[w]:.1f} s (start-up {runs[w][2]:.1f} s)")
-    t.add_row("identical on 1 and 2 workers", str(out["identical"]))
-    t.add_row("speedup 2 vs 1 workers", f"{speedup:.2f}")
+        t.add_row(f"wall, {w} worker(s)", ", ".join(f"{v:.1f}" for v in walls[w]) +
+                  f" s (median {wall[w]:.1f} s; start-up {out['startup_s'][str(w)]:.1f} s)")
+    t.add_row("identical on 1 and 2 workers (every run)", str(out["identical"]))
+    t.add_row("speedup 2 vs 1 workers", f"{speedup:.2f} (median of "
+              + ", ".join(f"{v:.2f}" for v in speedups) + ")")
     t.add_row("Ecu.step per cylinder-cycle", f"{ms_cyl:.2f} ms")
     t.add_row("cost per injector x operating point", f"{per_point:.2f} core-s "
               f"(W_best search {parts['w_best_share'] * 100:.0f} %)")

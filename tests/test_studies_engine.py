@@ -121,6 +121,23 @@ def test_a_worker_holds_only_the_task_it_runs(client):
     Event("release", client=client).clear()
 
 
+def log_a_worker_error(_: int = 0) -> str:
+    import logging
+    logging.getLogger("distributed.worker").error("worker-side error log 7f3a")
+    return "logged"
+
+
+def test_worker_error_logs_do_not_reach_the_terminal(capfd):
+    """A local worker's ERROR log (distributed closes the scheduler first, so a
+    heartbeat in flight at the close logs a traceback: seen after a Ctrl-C of
+    ``bench-tool fleet``) is not printed; a failing task is still reported
+    with its outcome (test_two_workers_equal_serial_and_a_failing_task_is_named)."""
+    with open_client(EngineConfig(workers=1, progress=False)) as c:
+        c.wait_for_workers(1, timeout=120)
+        assert set(c.run(log_a_worker_error).values()) == {"logged"}
+    assert "worker-side error log 7f3a" not in capfd.readouterr().err
+
+
 def thread_pools(_: int) -> tuple[int, int, int]:
     """(numba's configured threads, numba's threads for this task, the
     largest BLAS/OpenMP pool) as a task sees them."""

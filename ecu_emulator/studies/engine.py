@@ -202,7 +202,13 @@ def open_client(config: EngineConfig) -> Iterator[Any]:
         cluster = LocalCluster(n_workers=config.n_local_workers(), threads_per_worker=1,
                                processes=True, host="127.0.0.1", dashboard_address=None,
                                worker_dashboard_address=None, env=dict(WORKER_ENV),
-                               config=WORKER_CONFIG, silence_logs=logging.ERROR,
+                               # Only CRITICAL from the workers: every task's
+                               # error comes back with its outcome, and the
+                               # ERRORs a worker logs are races of closing
+                               # (distributed closes the scheduler before the
+                               # workers, so a heartbeat then in flight
+                               # prints a traceback, seen after a Ctrl-C).
+                               config=WORKER_CONFIG, silence_logs=logging.CRITICAL,
                                # No dashboard; the scheduler's small HTTP server
                                # (health, metrics) on a free port of 127.0.0.1
                                # instead of 8787, which another cluster may hold.
