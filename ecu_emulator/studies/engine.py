@@ -15,9 +15,9 @@ Specification:
   after the other (the serial reference path, no Dask); otherwise on a
   ``dask.distributed`` cluster: a ``LocalCluster`` started here (processes,
   one thread each, scheduler and workers bound to 127.0.0.1, no dashboard,
-  no statistical profiler, one task at a time per worker), or a running scheduler given by address
-  (``tcp://host:8786``, a cluster started with ``dask scheduler`` /
-  ``dask worker`` or any deployment Dask supports). On a cluster every task
+  no statistical profiler, one task at a time per worker), or a running
+  scheduler given by address (``tcp://host:8786``, a cluster started with
+  ``dask scheduler`` / ``dask worker`` or any deployment Dask supports). On a cluster every task
   runs on one core: numba's and the BLAS libraries' thread pools are
   limited to one thread around the call (:func:`_on_one_core`), so ``W``
   single-threaded workers use ``W`` cores.
