@@ -17,6 +17,8 @@ import can.util
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from cng_contract import SearchStrategy
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NO_ECU = 0, 1, 2, 3
 
 
@@ -306,6 +308,15 @@ def _cmd_mode(args: argparse.Namespace, console: Console) -> int:
     return _with_client(args, console, work)
 
 
+def _cmd_strategy(args: argparse.Namespace, console: Console) -> int:
+    def work(client):
+        ack = client.set_strategy(args.strategy, args.cylinder, args.stop)
+        where = "all cylinders" if args.cylinder is None else f"cylinder {args.cylinder}"
+        console.print(f"strategy {args.strategy} on {where}, {args.stop or 'both'} stop(s) "
+                      f"acknowledged (seq {ack.seq_no})")
+    return _with_client(args, console, work)
+
+
 def _cmd_pattern(args: argparse.Namespace, console: Console) -> int:
     def work(client):
         if args.clear:
@@ -457,6 +468,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = bench_command("mode", "switch the control mode")
     p.add_argument("mode", choices=("closed_loop_2d", "closed_loop_1d", "table_only", "off"))
     p.set_defaults(handler=_cmd_mode)
+    p = bench_command("strategy", "switch the search strategy of the optimisers (fresh ones, "
+                                  "from the look-up table)")
+    p.add_argument("strategy", choices=[s.label for s in SearchStrategy])
+    p.add_argument("--cylinder", type=int, choices=(1, 2, 3, 4))
+    p.add_argument("--stop", choices=("opening", "closing", "both"))
+    p.set_defaults(handler=_cmd_strategy)
     p = bench_command("pattern", "manual pulse-pattern override (us), or --clear")
     p.add_argument("--cylinder", type=int, choices=(1, 2, 3, 4))
     for flag in ("--t-p-o", "--t-b-o", "--t-p-c", "--t-b-c"):

@@ -76,6 +76,7 @@ from cng_contract import (
     ControlMode,
     MessageSpec,
     Receiver,
+    SearchStrategy,
     find_dbc,
 )
 
@@ -182,6 +183,9 @@ class EcuStatus:
     u_supply_meas_V: float
     p_gas_meas_bar: float
     coil_temps_degC: tuple[float | None, ...]  #: per cylinder 1..4, None before the first
+    #: search strategy of all optimisers, or "mixed" (``ECU_CoilTemp.OptStrategy``);
+    #: None before the first ``ECU_CoilTemp``
+    strategy: str | None
     reject_counters: Mapping[str, int]        #: crc, counter, length, unknown_id, out_of_range, flood
     rx_time: float                            #: client monotonic time of the ECU_Status [s]
 
@@ -309,6 +313,7 @@ class BenchClient:
         self._status_time = 0.0
         self._status_gen = 0
         self._coil: dict[int, float] = {}
+        self._strategy: str | None = None
         self._rejects: dict[str, int] = {}
         self._partial: dict[int, dict[str, Any]] = {}
         self._latest: dict[int, InjectionReport] = {}
@@ -435,6 +440,16 @@ class BenchClient:
         "table_only" or "off"."""
         ControlMode.from_label(mode)    # ValueError naming the modes
         return self._command(f"set_mode {mode}", CommandAction.SET_MODE.label, mode=mode)
+
+    def set_strategy(self, name: str, cylinder: int | None = None,
+                     stop: str | None = None) -> Ack:
+        """Switch the search strategy of ``cylinder`` (1..4 or all) and ``stop``
+        ("opening", "closing" or both) to ``name`` ("dfp", "bayes",
+        "nelder_mead" or "spsa"): the ECU starts fresh optimisers of that kind
+        from its table. The active one is :attr:`EcuStatus.strategy`."""
+        SearchStrategy.from_label(name)    # ValueError naming the strategies
+        return self._command(f"set_strategy {name}", CommandAction.SET_STRATEGY.label,
+                             target=_target(cylinder), stop=_stop(stop), strategy=name)
 
     def clear_faults(self) -> Ack:
         """Reset the ECU's latched fault flags and reject counters."""
@@ -564,7 +579,8 @@ class BenchClient:
         return seq
 
     def _command(self, what: str, action: str, *, target: str = "all", stop: str = "both",
-                 mode: str = "off", pre_send: Callable[[], None] | None = None) -> Ack:
+                 mode: str = "off", strategy: str = "dfp",
+                 pre_send: Callable[[], None] | None = None) -> Ack:
         with self._cmd_lock:
             start = self._clock()
             deadline = start + self.response_timeout_s
@@ -577,7 +593,7 @@ class BenchClient:
                     self._cond.wait(min(remaining, 0.05))
                 seq = self._next_seq()
             values = {"CMD_Action": action, "CMD_SeqNo": seq, "CMD_Target": target,
-                      "CMD_Stop": stop, "CMD_Mode": mode}
+                      "CMD_Stop": stop, "CMD_Mode": mode, "CMD_Strategy": strategy}
             attempts = 0
             while True:
                 attempts += 1
@@ -727,6 +743,7 @@ class BenchClient:
         elif name == "ECU_CoilTemp":
             for i in range(1, 5):
                 self._coil[i] = v[f"T_coil_est_cyl{i}_degC"]
+            self._strategy = v["OptStrategy"]
         elif name == "ECU_RejectCounters":
             for sig, key in REJECT_SIGNALS.items():
                 if sig in v:
@@ -799,6 +816,7 @@ class BenchClient:
             ack_result=st["ST_CmdAckResult"], flags=flags,
             u_supply_meas_V=st["U_supply_meas_V"], p_gas_meas_bar=st["p_gas_meas_bar"],
             coil_temps_degC=tuple(self._coil.get(i) for i in range(1, 5)),
+            strategy=self._strategy,
             reject_counters=dict(self._rejects), rx_time=self._status_time)
 
     def _silence_message(self, what: str) -> str:

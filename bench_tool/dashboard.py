@@ -179,7 +179,7 @@ def render(snap: Snapshot):
     else:
         temps = " ".join(_fmt(t, ".0f") for t in st.coil_temps_degC)
         flags = ", ".join(sorted(st.active_flags)) or "none"
-        ecu = Text(f"ECU {st.state}  mode {st.mode}  supply {st.u_supply_meas_V:.2f} V  "
+        ecu = Text(f"ECU {st.state}  mode {st.mode}  strategy {st.strategy or '?'}  supply {st.u_supply_meas_V:.2f} V  "
                    f"gas {st.p_gas_meas_bar:.2f} bar  coil temps {temps} degC  flags: {flags}  "
                    f"rejected by ECU: {dict(st.reject_counters)}")
     op = snap.operating_point

@@ -5,7 +5,7 @@ pressure, coil temperature, engine speed), reinitialise one or all channels,
 cycle the control mode and start/stop a recording; the command line takes
 the same as words (``set u 10``, ``set p 9.3``, ``set t 80``, ``set n 6000``,
 ``set ti 4500``, ``reinit``, ``reinit 2 opening``, ``mode table_only``,
-``record run.blf``, ``stop``, ``quit``). Every request runs in a worker
+``strategy nelder_mead``, ``strategy spsa 2``, ``record run.blf``, ``stop``, ``quit``). Every request runs in a worker
 thread, so a slow or silent ECU never freezes the view; its result appears in
 the message lines under the dashboard.
 """
@@ -17,9 +17,13 @@ from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.widgets import Footer, Input, Static
 
+from cng_contract import SearchStrategy
+
 from .dashboard import DashboardModel, render
 
 MODES = ("closed_loop_2d", "closed_loop_1d", "table_only", "off")
+#: the contract's ``CMD_Strategy`` labels
+STRATEGY_NAMES = tuple(s.label for s in SearchStrategy)
 #: command-line and key names of the operating-point fields, with their step per key press
 OP_FIELDS = {
     "u": ("u_supply_V", 0.5), "p": ("p_gas_bar", 0.5), "t": ("T_coil_degC", 10.0),
@@ -161,6 +165,10 @@ class BenchApp(App):
             elif cmd == "mode" and len(args) == 1 and args[0] in MODES:
                 self.mode_index = MODES.index(args[0])
                 self._request(f"mode {args[0]}", lambda: self.client.set_mode(args[0]))
+            elif cmd == "strategy" and 1 <= len(args) <= 2 and args[0] in STRATEGY_NAMES:
+                name = args[0]
+                cyl = int(args[1]) if len(args) > 1 and args[1] != "all" else None
+                self._request(f"strategy {name}", lambda: self.client.set_strategy(name, cyl))
             elif cmd == "record" and len(args) <= 1:
                 self.stop_recording()
                 self.start_recording(args[0] if args else self.record_path)
@@ -170,7 +178,8 @@ class BenchApp(App):
                 self.exit()
             else:
                 self.model.note(f"unknown command {line!r} (set u|p|t|n|ti VALUE, reinit [cyl] "
-                                "[opening|closing], mode NAME, record FILE, stop, quit)")
+                                "[opening|closing], mode NAME, strategy NAME [cyl], record FILE, stop, "
+                                "quit)")
         except ValueError:
             self.model.note(f"bad number in {line!r}")
 

@@ -38,13 +38,15 @@ from .enums import (
     EcuState,
     OptimiserState,
     ReinitReason,
+    SearchStrategy,
     StatusMode,
+    StatusStrategy,
 )
 
 __all__ = [
     "BENCH_POLICY", "DBC_ENV_VAR", "DBC_FILE_NAME", "E2E_SIGNALS", "ECU_POLICY", "REJECT_REASONS",
     "REJECT_SIGNALS", "AckResult", "AliveCounter", "CommandAction", "CommandStop", "Contract",
     "ContractError", "ControlMode", "DbcEnum", "EcuState", "MessageSpec", "OptimiserState",
-    "Policy", "Received", "Receiver", "ReinitReason", "SignalSpec", "StatusMode", "e2e_check",
-    "e2e_counter", "e2e_protect", "find_dbc", "message_attr",
+    "Policy", "Received", "Receiver", "ReinitReason", "SearchStrategy", "SignalSpec", "StatusMode",
+    "StatusStrategy", "e2e_check", "e2e_counter", "e2e_protect", "find_dbc", "message_attr",
 ]

@@ -106,6 +106,33 @@ class CommandAction(DbcEnum):
     REINIT = 1
     SET_MODE = 2
     CLEAR_FAULTS = 3
+    SET_STRATEGY = 4     #: since the same ProtocolVersion 1; an older ECU rejects it
+
+
+class SearchStrategy(DbcEnum):
+    """``CMD_Strategy``: the search strategy commanded by ``set_strategy``.
+
+    The labels are the names of the ECU's strategy registry
+    (``ecu_emulator.controller.strategies.STRATEGIES``, in its order); the
+    emulator refuses to start on a contract whose table differs from it.
+    A raw value never changes meaning: a new strategy gets the next value.
+    """
+
+    DFP = 0
+    BAYES = 1
+    NELDER_MEAD = 2
+    SPSA = 3
+
+
+class StatusStrategy(DbcEnum):
+    """``OptStrategy`` (in ``ECU_CoilTemp``): a :class:`SearchStrategy`, or
+    ``mixed`` when the optimisers do not all run the same one."""
+
+    DFP = 0
+    BAYES = 1
+    NELDER_MEAD = 2
+    SPSA = 3
+    MIXED = 4
 
 
 class CommandStop(DbcEnum):
@@ -128,4 +155,6 @@ ENUM_SIGNALS: dict[type[DbcEnum], tuple[tuple[str, str], ...]] = {
     AckResult: (("ECU_Status", "ST_CmdAckResult"),),
     CommandAction: (("BENCH_Command", "CMD_Action"),),
     CommandStop: (("BENCH_Command", "CMD_Stop"),),
+    SearchStrategy: (("BENCH_Command", "CMD_Strategy"),),
+    StatusStrategy: (("ECU_CoilTemp", "OptStrategy"),),
 }

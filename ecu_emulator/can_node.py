@@ -41,9 +41,15 @@ Reactions (the documented behaviour of this ECU):
   A command frame that passes the E2E check but carries an out-of-range value
   is counted (``out_of_range``) *and* acknowledged ``rejected_invalid``.
   ``set_mode`` applies to all cylinders and both stops (``CMD_Target`` must be
-  ``all`` and ``CMD_Stop`` ``both``, else ``rejected_invalid``). In safe state
-  ``reinit`` and ``set_mode`` are ``rejected_state``; ``none`` and
-  ``clear_faults`` are always accepted.
+  ``all`` and ``CMD_Stop`` ``both``, else ``rejected_invalid``).
+  ``set_strategy`` applies to the cylinder(s) and stop(s) of ``CMD_Target`` /
+  ``CMD_Stop``, like ``reinit``: each optimiser is its own search, so one
+  cylinder or stop may try another strategy beside the rest on the same
+  bench (``Ecu.set_strategy``: fresh optimisers of ``CMD_Strategy``'s kind,
+  restarted from the table, reason ``bench_request``). A ``CMD_Strategy``
+  outside its value table is ``out_of_range`` and ``rejected_invalid`` as
+  above. In safe state ``reinit``, ``set_mode`` and ``set_strategy`` are
+  ``rejected_state``; ``none`` and ``clear_faults`` are always accepted.
 - ``BENCH_ManualPattern`` has no sequence number, so its result is
   acknowledged through the next ``BENCH_Command``: a command with
   ``CMD_Action = none`` is acknowledged with the result of the latest
@@ -66,7 +72,8 @@ Reactions (the documented behaviour of this ECU):
 Transmit path (ECU -> bench): after every engine cycle the four per-injection
 frames per cylinder in firing order (``ECU_PulsePattern``, ``ECU_Energy``,
 ``ECU_EnergyTrue`` unless disabled, ``ECU_OptimiserState``); ``ECU_Status``,
-``ECU_CoilTemp`` and ``ECU_RejectCounters`` (pages alternating) on their
+``ECU_CoilTemp`` (with ``OptStrategy``, the ``Ecu.strategy``) and
+``ECU_RejectCounters`` (pages alternating) on their
 ``GenMsgCycleTime`` in *emulated* engine time (in fast mode one engine cycle
 may span several cycle times: each message is then sent once, never in a
 burst), and at least once per ``GenMsgCycleTime`` of the bench-facing clock
@@ -108,12 +115,15 @@ from cng_contract import (
     CommandStop,
     Contract,
     EcuState,
+    ContractError,
     MessageSpec,
     Receiver,
+    SearchStrategy,
     StatusMode,
     find_dbc,
 )
 
+from .controller.strategies import STRATEGIES
 from .ecu_types import (
     ControlMode,
     CycleReport,
@@ -201,6 +211,7 @@ class CanNode:
         self.n_cylinders = int(ecu.n_cylinders)
 
         self._t_emu = 0.0
+        _check_strategy_table()
         self._receiver = Receiver(c, "BENCH")
         self._flood = {fid: _FloodState() for fid in self._receiver.frame_ids}
         self._tx_counter = {spec.frame_id: 0 for spec in c.by_id.values() if spec.sender == "ECU"}
@@ -526,17 +537,18 @@ class CanNode:
         cylinder = None if target == 0 else target
         stop = CommandStop(int(values["CMD_Stop"]))
         mode = ControlMode(int(values["CMD_Mode"]))
+        strategy = SearchStrategy(int(values["CMD_Strategy"]))
         if cylinder is not None and cylinder > self.n_cylinders:
             result = AckResult.REJECTED_INVALID
         else:
-            result = self._execute(action, cylinder, stop, mode)
+            result = self._execute(action, cylinder, stop, mode, strategy)
         self._manual_result = None
-        log.info("command seq %d %s target %d stop %s mode %s -> %s", seq, action.label,
-                 target, stop.label, mode.label, result.label)
+        log.info("command seq %d %s target %d stop %s mode %s strategy %s -> %s", seq,
+                 action.label, target, stop.label, mode.label, strategy.label, result.label)
         self._ack(seq, result)
 
     def _execute(self, action: CommandAction, cylinder: int | None, stop: CommandStop,
-                 mode: ControlMode) -> AckResult:
+                 mode: ControlMode, strategy: SearchStrategy) -> AckResult:
         """Run one command (cylinder already checked); its acknowledge result."""
         stop_name = None if stop is CommandStop.BOTH else stop.label
         if action is CommandAction.NONE:      # the fence of a manual pattern
@@ -552,6 +564,8 @@ class CanNode:
             return AckResult.REJECTED_STATE
         if action is CommandAction.REINIT:
             return self._call(self.ecu.request_reinit, cylinder, stop_name)
+        if action is CommandAction.SET_STRATEGY:
+            return self._call(self.ecu.set_strategy, strategy.label, cylinder, stop_name)
         result = self._call(self.ecu.set_mode, mode)
         if result is AckResult.ACCEPTED:
             self._mode = mode
@@ -713,7 +727,7 @@ class CanNode:
         if name == "ECU_Status":
             self._send(name, self.status_values())
         elif name == "ECU_CoilTemp":
-            values = {}
+            values: dict[str, Any] = {"OptStrategy": self.ecu.strategy}
             for i, temp in self._coil_by_cyl.items():
                 values[f"T_coil_est_cyl{i}_degC"] = temp
             self._send(name, values)
@@ -758,6 +772,15 @@ class CanNode:
             return
         self._tx_counter[spec.frame_id] = (counter + 1) % 15
         self.stats.frames_tx += 1
+
+
+def _check_strategy_table() -> None:
+    """The contract's ``CMD_Strategy`` table must be the strategy registry, in
+    its order (one list: the raw value of a name is its place there)."""
+    labels = [m.label for m in SearchStrategy]
+    if labels != list(STRATEGIES):
+        raise ContractError(f"CMD_Strategy values {labels} are not the ECU's strategies "
+                            f"{list(STRATEGIES)} (controller.strategies.STRATEGIES)")
 
 
 def _energy(w: float) -> float:

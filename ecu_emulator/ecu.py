@@ -33,6 +33,7 @@ import numpy as np
 from .controller.acquisition import Acquisition, AcquisitionConfig
 from .controller.channel import (BaseTable, ChannelConfig, CylinderController, SafeLimits,
                                  default_table_path)
+from .controller.strategies import STRATEGIES, check_strategy
 from .controller.supervisor import Decision, FuzzySupervisor, SupervisorConfig, SupervisorInput
 from .ecu_types import (ControlMode, CycleReport, CylinderReport, EcuStatus,
                         OperatingPointCommand, PulsePatternUs, ReinitReason)
@@ -241,6 +242,13 @@ class Ecu:
         return self._mode
 
     @property
+    def strategy(self) -> str:
+        """The search strategy of all optimisers, or ``"mixed"`` if they differ
+        (after :meth:`set_strategy` for one cylinder or stop)."""
+        names = {c.strategy(stop) for c in self.controllers for stop in ("opening", "closing")}
+        return names.pop() if len(names) == 1 else "mixed"
+
+    @property
     def in_safe_state(self) -> bool:
         """True between :meth:`enter_safe_state` and :meth:`leave_safe_state`."""
         return self._safe
@@ -322,6 +330,26 @@ class Ecu:
             self.controllers[i].reinit(ReinitReason.BENCH_REQUEST, stop)
             self.supervisor.request_reinit(i, "bench_request", t_s=self.t_s)
             self._pending.append(f"cyl{i + 1} reinit {stop or 'both'}: bench_request")
+
+    def set_strategy(self, strategy: str, cylinder: int | None = None,
+                     stop: str | None = None) -> None:
+        """Switch the search strategy (a name of ``controller.strategies.STRATEGIES``)
+        of one cylinder (1-based) or all (None), one stop ("opening",
+        "closing") or both (None) at run time: fresh optimisers of that
+        kind, restarted from the table as :meth:`request_reinit` (reason
+        BENCH_REQUEST; see ``CylinderController.set_strategy``). ValueError
+        (nothing changed) for an unknown name, cylinder or stop;
+        RuntimeError in the safe state."""
+        check_strategy(strategy)
+        if stop not in ("opening", "closing", None):
+            raise ValueError(f"stop must be 'opening', 'closing' or None (got {stop!r})")
+        idx = range(self.n_cylinders) if cylinder is None else [self._index(cylinder)]
+        if self._safe:
+            raise RuntimeError("strategy change refused in the safe state")
+        for i in idx:
+            self.controllers[i].set_strategy(strategy, stop)
+            self.supervisor.request_reinit(i, "bench_request", t_s=self.t_s)
+            self._pending.append(f"cyl{i + 1} strategy {strategy} {stop or 'both'}: bench_request")
 
     def set_mode(self, mode: ControlMode) -> None:
         """Set the control mode of all cylinders (takes effect with the next
@@ -514,9 +542,14 @@ def warm_up(config: EcuConfig | None = None) -> float:
     cached on disk after the first run) by stepping a throwaway :class:`Ecu`
     once; returns the seconds it took. Call it before a bus goes live: on a cold cache the first engine
     cycle takes several seconds, and a node blocked that long looks like an
-    ECU that does not answer."""
+    ECU that does not answer. Every search strategy is built once too, so
+    that a ``set_strategy`` at run time does not import its libraries in the
+    middle of an engine cycle (scikit-learn for ``bayes``: about 1 s)."""
     t0 = time.monotonic()
-    Ecu(config).step()
+    ecu = Ecu(config)
+    ecu.step()
+    for name in STRATEGIES:
+        ecu.set_strategy(name)
     return time.monotonic() - t0
 
 

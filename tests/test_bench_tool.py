@@ -58,6 +58,7 @@ def bus_args(channel):
 
 @pytest.mark.parametrize("argv", [
     ["set", "--rpm", "3000", "--t-inj", "4500", "--supply", "13.5"], ["reinit", "--cylinder", "2"], ["mode", "table_only"],
+    ["strategy", "spsa", "--cylinder", "2"],
     ["pattern", "--cylinder", "1", "--t-p-o", "1400", "--t-b-o", "300", "--t-p-c", "950",
      "--t-b-c", "600"],
 ])
@@ -83,6 +84,24 @@ def test_one_shot_commands_with_ecu(emulator, capsys):
     assert main(["pattern", "--clear"] + bus_args(emulator)) == 0
     out = capsys.readouterr().out
     assert "acknowledged" in out and "rejected by the ECU" in out
+
+
+def test_strategy_command_switches_and_the_dashboard_shows_it(emulator, client, capsys):
+    assert client.wait_for(lambda: client.status().strategy, 60) == "dfp"
+    assert main(["strategy", "nelder_mead", "--cylinder", "2"] + bus_args(emulator)) == 0
+    assert "strategy nelder_mead on cylinder 2, both stop(s) acknowledged" in capsys.readouterr().out
+    client.wait_for(lambda: client.status().strategy == "mixed", 60)
+    assert main(["strategy", "bayes"] + bus_args(emulator)) == 0
+    client.wait_for(lambda: client.status().strategy == "bayes", 60)
+    model = DashboardModel(client).start()
+    try:
+        wait_until(lambda: "strategy bayes" in render_text(model.snapshot()), 60,
+                   "the dashboard showing the active strategy")
+    finally:
+        model.stop()
+    with pytest.raises(SystemExit):            # argparse: not a strategy of the contract
+        main(["strategy", "cmaes"] + bus_args(emulator))
+    assert "invalid choice: 'cmaes'" in capsys.readouterr().err
 
 
 def test_shipped_scenario_passes(client):

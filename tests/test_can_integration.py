@@ -32,8 +32,12 @@ import can
 import pytest
 
 from bench_tool.client import BenchClient, CommandRejected, NoEcuResponse, WaitTimeout
+from cng_contract import e2e_protect
 from ecu_emulator import cli
 from ecu_emulator.can_node import CanNode
+from ecu_emulator.controller.dfp import DFPOptimiser
+from ecu_emulator.controller.strategies.nelder_mead import NelderMeadStrategy
+from ecu_emulator.controller.strategies.spsa import SPSAStrategy
 from ecu_emulator.ecu import Ecu, warm_up
 from procs import end_group, popen_group
 from waiting import PipeReader
@@ -181,6 +185,7 @@ def bench(request):
         client.wait_for(lambda: client.status().state != "safe_state", WAIT_S)
         client.clear_manual_pattern()
         client.set_mode("closed_loop_2d")
+        client.set_strategy("dfp")
         client.clear_faults()
         _settle_with_bench_reinit(client)
     yield client
@@ -393,6 +398,83 @@ def test_mode_change_takes_effect(bench):
                for c in cycles for r in c.cylinders)
     bench.set_mode("closed_loop_2d")
     bench.wait_for(lambda: bench.status().mode == "closed_loop_2d", WAIT_S)
+
+
+@pytest.fixture
+def in_process():
+    """(emulator, client) of a fresh in-process emulator at the default operating point."""
+    emu = InProcessEmulator()
+    bus = emu.bus()
+    client = BenchClient(bus, response_timeout_s=SLOW_ECU_TIMEOUT_S)
+    client.set_operating_point(**OP)
+    yield emu, client
+    client.close()
+    bus.shutdown()
+    emu.close()
+
+
+def test_strategy_switch_over_can_runs_the_new_strategy(in_process):
+    emu, bench = in_process
+    ctrl = emu.ecu.controller
+    assert bench.wait_for(lambda: bench.status().strategy, WAIT_S) == "dfp"
+    # one cylinder's closing stop: acknowledged, restarted from the table, reported mixed
+    with bench.cycle_reports(timeout_s=WAIT_S) as reports:
+        _until_searched(reports, 2, "close")
+        assert bench.set_strategy("nelder_mead", cylinder=2, stop="closing").result == "accepted"
+        _, r = _first_with(reports, 2, "close", "bench_request")
+    assert r.iter_close == 0 and r.reinit_reason_open != "bench_request"
+    bench.wait_for(lambda: bench.status().strategy == "mixed", WAIT_S)
+    assert isinstance(ctrl(2).optimiser("closing"), NelderMeadStrategy)
+    assert isinstance(ctrl(2).optimiser("opening"), DFPOptimiser)
+    assert isinstance(ctrl(1).optimiser("closing"), DFPOptimiser)
+    # every cylinder and stop: the new optimisers are the ones told the measurements
+    assert bench.set_strategy("spsa").result == "accepted"
+    bench.wait_for(lambda: bench.status().strategy == "spsa", WAIT_S)
+    spsa = {(c, s): ctrl(c).optimiser(s) for c in (1, 2, 3, 4) for s in ("opening", "closing")}
+    assert all(isinstance(o, SPSAStrategy) for o in spsa.values())
+    bench.wait_for(lambda: all(o.n_measurements >= 3 for o in spsa.values()), WAIT_S)
+    assert all(ctrl(c).optimiser(s) is o for (c, s), o in spsa.items())
+
+
+def test_unknown_strategy_value_is_rejected_and_counted(in_process):
+    emu, bench = in_process
+    next_cycles(bench, 2)
+    before = bench.wait_for(lambda: bench.status().reject_counters.get("out_of_range") is not None
+                            and bench.status(), WAIT_S).reject_counters["out_of_range"]
+    # What a bench with a newer table would send: CMD_Strategy raw 9, not in this table.
+    spec = bench.contract.by_name["BENCH_Command"]
+    with can.Bus(interface="virtual", channel=emu.channel) as raw_bus:
+        for counter in (7, 8):      # the second is in sequence after the first (resync)
+            frame = bytearray(bench.contract.encode("BENCH_Command", {
+                "CMD_Action": "set_strategy", "CMD_SeqNo": 201, "CMD_Strategy": "spsa"}, counter))
+            frame[4] = (frame[4] & 0xF0) | 9
+            e2e_protect(frame, spec.data_id)
+            raw_bus.send(can.Message(arbitration_id=spec.frame_id, data=frame, is_extended_id=False))
+    st = bench.wait_for(lambda: (s := bench.status()).ack_seq_no == 201 and s, WAIT_S)
+    assert st.ack_result == "rejected_invalid"
+    bench.wait_for(lambda: bench.status().reject_counters["out_of_range"] > before, WAIT_S)
+    assert len(next_cycles(bench, 2)[-1].cylinders) == 4        # still running, unchanged
+    assert bench.status().strategy == "dfp" and emu.ecu.strategy == "dfp"
+    with pytest.raises(ValueError, match="SearchStrategy must be one of"):
+        bench.set_strategy("cmaes")
+
+
+def test_bench_tool_strategy_command_against_an_emulator_process(remote_emulator, capsys):
+    from bench_tool.cli import main
+    args = ["--interface", "remote", "--channel", remote_emulator.url]
+    bus = remote_emulator.bus()
+    client = BenchClient(bus, response_timeout_s=SLOW_ECU_TIMEOUT_S)
+    try:
+        client.set_operating_point(**OP)
+        assert main(["strategy", "bayes", "--cylinder", "3", "--stop", "opening", *args]) == 0
+        assert "strategy bayes on cylinder 3, opening stop(s) acknowledged" in capsys.readouterr().out
+        client.wait_for(lambda: client.status().strategy == "mixed", WAIT_S)
+        assert main(["strategy", "nelder_mead", *args]) == 0
+        client.wait_for(lambda: client.status().strategy == "nelder_mead", WAIT_S)
+    finally:
+        assert main(["strategy", "dfp", *args]) == 0      # the process is shared
+        client.close()
+        bus.shutdown()
 
 
 def test_manual_override_obeyed_and_rejected_outside_safe_limits(bench):

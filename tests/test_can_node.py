@@ -56,6 +56,7 @@ class SpyEcu:
         self.cycle = 0
         self.rpm = 6000.0
         self.mode = ControlMode.CLOSED_LOOP_2D
+        self.strategy = "dfp"
         self.manual: list[PulsePatternUs | None] = [None] * 4
         self.safe_reasons: list[str] = []
         self.safe = False
@@ -83,6 +84,10 @@ class SpyEcu:
     def set_mode(self, mode) -> None:
         self.calls.append(("mode", mode))
         self.mode = mode
+
+    def set_strategy(self, strategy, cylinder=None, stop=None) -> None:
+        self.calls.append(("strategy", strategy, cylinder, stop))
+        self.strategy = strategy if cylinder is None and stop is None else "mixed"
 
     def safe_limits_us(self, cylinder):
         return {"t_b_o_us": (0.0, self.max_width_us), "t_b_c_us": (0.0, self.max_width_us)}
@@ -167,9 +172,10 @@ class Bench:
         self.send("BENCH_OpPointEngine", {"n_engine_rpm": rpm, "t_inj_us": t_inj})
         self.send("BENCH_OpPointEnv", {"U_supply_V": u, "p_gas_bar": p, "T_coil_degC": temp})
 
-    def command(self, action: str, seq: int, target="all", stop="both", mode="off") -> None:
+    def command(self, action: str, seq: int, target="all", stop="both", mode="off",
+                strategy="dfp") -> None:
         self.send("BENCH_Command", {"CMD_Action": action, "CMD_SeqNo": seq, "CMD_Target": target,
-                                    "CMD_Stop": stop, "CMD_Mode": mode})
+                                    "CMD_Stop": stop, "CMD_Mode": mode, "CMD_Strategy": strategy})
 
     def read(self) -> list[tuple[str, dict]]:
         """Every ECU frame received so far, E2E- and sequence-checked, decoded."""
@@ -616,8 +622,14 @@ def test_commands_are_executed_and_acknowledged_at_once(rig):
         (("set_mode", 14, "cyl1", "both", "off"), "rejected_invalid", None),
         (("none", 15), "accepted", None),
         (("clear_faults", 16), "accepted", None),
+        (("set_strategy", 17, "cyl3", "closing", "off", "spsa"), "accepted",
+         ("strategy", "spsa", 3, "closing")),
+        (("set_strategy", 19, "all", "both", "off", "nelder_mead"), "accepted",
+         ("strategy", "nelder_mead", None, None)),
     ]
-    for args, result, call in expectations:
+    for k, (args, result, call) in enumerate(expectations):
+        if k % 4 == 3:
+            bench.heartbeat()             # the list outlasts the heartbeat timeout
         bench.read()
         n_calls = len(ecu.calls)
         bench.command(*args)
@@ -630,8 +642,36 @@ def test_commands_are_executed_and_acknowledged_at_once(rig):
         else:
             assert ecu.calls[n_calls:] == []
         node.advance(3)                   # > GenMsgDelayTime
-    st_ = statuses(run(node, bench, 5))[-1]
-    assert str(st_["ST_Mode"]) == "table_only"
+    frames = run(node, bench, 5)
+    assert str(statuses(frames)[-1]["ST_Mode"]) == "table_only"
+    coil = [v for n, v in frames if n == "ECU_CoilTemp"]
+    assert coil and str(coil[-1]["OptStrategy"]) == "nelder_mead"
+
+
+def test_coil_temp_frame_reports_the_ecus_strategy_or_mixed(rig):
+    node, ecu, bench = rig
+    node.advance(3)
+    for strategy, seen in (("spsa", "spsa"), ("mixed", "mixed"), ("dfp", "dfp")):
+        ecu.strategy = strategy
+        bench.read()                      # frames sent before the change
+        coil = [v for n, v in run(node, bench, 6) if n == "ECU_CoilTemp"]
+        assert coil and {str(v["OptStrategy"]) for v in coil} == {seen}
+
+
+def test_unknown_strategy_value_is_counted_and_rejected_never_applied(rig):
+    node, ecu, bench = rig
+    node.advance(3)
+    bench.read()
+    n_calls = len(ecu.calls)
+    for raw in (4, 9, 15):               # CMD_Strategy has 4 bits; 0..3 are in its table
+        assert node.handle_frame(bench.frame("BENCH_Command", raw={
+            "CMD_Action": 4, "CMD_SeqNo": 30 + raw, "CMD_Strategy": raw})) == "out_of_range"
+        node.advance(3)
+        st_ = statuses(bench.read())
+        assert (st_[0]["ST_CmdAckSeqNo"], str(st_[0]["ST_CmdAckResult"])) == (30 + raw,
+                                                                             "rejected_invalid")
+    assert node.counters["out_of_range"] == 3 and ecu.calls[n_calls:] == []
+    assert ecu.strategy == "dfp"
 
 
 def test_acknowledge_status_respects_the_minimum_spacing(rig):

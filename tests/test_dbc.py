@@ -514,6 +514,85 @@ def test_enumerations_are_the_dbc_value_tables(db):
                 {int(e): e.name.lower() for e in enum}, (enum.__name__, signal)
 
 
+def test_strategy_value_tables_are_the_ecus_strategy_registry(db):
+    """One list: CMD_Strategy names every strategy of the registry, in its order, and
+    nothing else; OptStrategy the same plus mixed."""
+    from cng_contract import SearchStrategy, StatusStrategy
+    from ecu_emulator.controller.strategies import STRATEGIES
+
+    def labels(message, signal):
+        choices = db.get_message_by_name(message).get_signal_by_name(signal).choices
+        return [str(choices[k]) for k in sorted(choices)]
+    assert labels("BENCH_Command", "CMD_Strategy") == list(STRATEGIES)
+    assert labels("ECU_CoilTemp", "OptStrategy") == [*STRATEGIES, "mixed"]
+    assert [s.label for s in SearchStrategy] == list(STRATEGIES)
+    assert [s.label for s in StatusStrategy] == [*STRATEGIES, "mixed"]
+    assert "set_strategy" in labels("BENCH_Command", "CMD_Action")
+
+
+def test_set_strategy_round_trip_and_unknown_values_refused():
+    from cng_contract import BENCH_POLICY, ECU_POLICY, SearchStrategy
+    ecu, bench = Contract(DBC_PATH, policy=ECU_POLICY), Contract(DBC_PATH, policy=BENCH_POLICY)
+    spec = ecu.by_name["BENCH_Command"]
+    for s in SearchStrategy:
+        frame = bench.encode("BENCH_Command", {"CMD_Action": "set_strategy", "CMD_SeqNo": 7,
+                                               "CMD_Target": "cyl2", "CMD_Stop": "closing",
+                                               "CMD_Strategy": s.label}, 3)
+        raw, _ = ecu.decode(spec, frame)
+        assert raw is not None and (raw["CMD_Action"], raw["CMD_Strategy"]) == (4, int(s))
+        labels, _ = bench.decode(spec, frame)
+        assert labels is not None
+        assert (labels["CMD_Action"], labels["CMD_Strategy"], labels["CMD_Target"],
+                labels["CMD_Stop"]) == ("set_strategy", s.label, "cyl2", "closing")
+    with pytest.raises(ContractError, match="CMD_Strategy must be one of"):
+        bench.encode("BENCH_Command", {"CMD_Action": "set_strategy", "CMD_Strategy": "cmaes"}, 0)
+    for raw_value in range(len(SearchStrategy), 16):       # the rest of the 4 bits
+        bad = bytearray(frame)
+        bad[4] = (bad[4] & 0xF0) | raw_value                # CMD_Strategy: bits 32..35
+        e2e_protect(bad, spec.data_id)
+        values, why = ecu.decode(spec, bytes(bad))
+        assert values is None and "CMD_Strategy" in why
+    coil = bench.encode("ECU_CoilTemp", {"OptStrategy": "mixed"}, 0)
+    decoded, _ = bench.decode(bench.by_name["ECU_CoilTemp"], coil)
+    assert decoded is not None and decoded["OptStrategy"] == "mixed"
+
+
+#: The layout of the two messages set_strategy touched, as ProtocolVersion 1 had it
+#: before: signal -> (start bit, length, raw maximum).
+V1_LAYOUT = {
+    "BENCH_Command": {"CMD_Action": (12, 4, 3), "CMD_SeqNo": (16, 8, 255), "CMD_Target": (24, 3, 4),
+                      "CMD_Stop": (27, 2, 2), "CMD_Mode": (29, 3, 3)},
+    "ECU_CoilTemp": {f"T_coil_est_cyl{i}_degC": (4 + 12 * i, 12, 2400) for i in range(1, 5)},
+}
+
+
+def test_set_strategy_needs_no_protocol_version_bump(db):
+    """Backward compatible, so ProtocolVersion stays 1: every old signal keeps its bits
+    and range (CMD_Action only gains a value), the new signals sit in bits that were
+    reserved (sent as 0, ignored on receipt) and their 0 is the initial value, so an
+    old bench's frame decodes as before plus CMD_Strategy dfp, which only set_strategy
+    reads; and set_strategy (4) is above an old ECU's CMD_Action maximum, which counts
+    the frame out_of_range and acknowledges it rejected_invalid."""
+    assert int(db.dbc.attributes["ProtocolVersion"].value) == 1
+    new = {"BENCH_Command": "CMD_Strategy", "ECU_CoilTemp": "OptStrategy"}
+    for name, old in V1_LAYOUT.items():
+        m = db.get_message_by_name(name)
+        used = set()
+        for sig, (start, length, hi) in old.items():
+            s = m.get_signal_by_name(sig)
+            lo_now, hi_now = _raw_limits(s)
+            assert (s.start, s.length) == (start, length) and lo_now == 0, sig
+            assert hi_now == (4 if sig == "CMD_Action" else hi), sig
+            used |= set(range(start, start + length))
+        s = m.get_signal_by_name(new[name])
+        assert not used & set(range(s.start, s.start + s.length)), s.name
+        assert s.raw_initial == 0 and str(s.choices[0]) == "dfp"
+        assert {x.name for x in m.signals} == set(old) | {new[name], "E2E_CRC", "E2E_Counter"}
+    action = db.get_message_by_name("BENCH_Command").get_signal_by_name("CMD_Action")
+    assert {str(v): int(k) for k, v in action.choices.items()}["set_strategy"] \
+        > V1_LAYOUT["BENCH_Command"]["CMD_Action"][2]
+
+
 def test_contract_refuses_a_dbc_whose_value_table_differs(tmp_path):
     text = DBC_PATH.read_text(encoding="ascii")
     changed = text.replace('VAL_ 531 OptState_open 9 "manual"', 'VAL_ 531 OptState_open 9 "manual_x"')

@@ -71,7 +71,7 @@ from ..plant._numpy_exact import np_mean
 from ..plant.parameters import InjectorParameters, default_injector
 from .acquisition import SampledEvent
 from .dfp import DFPConfig, DFPState, PatternBounds, SearchMode, Vector, same_array
-from .strategies import STRATEGIES, Strategy, make_strategy
+from .strategies import Strategy, check_strategy, make_strategy
 from .lookup_table import LookupTable, Stop
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
                        TemperatureObserver, TemperatureObserverConfig, motion_onset)
@@ -359,9 +359,7 @@ class ChannelConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.learn_fraction <= 1.0:
             raise ValueError("learn_fraction must be in [0, 1]")
-        if self.strategy not in STRATEGIES:
-            raise ValueError(f"unknown strategy {self.strategy!r}; choose one of "
-                             f"{', '.join(sorted(STRATEGIES))}")
+        check_strategy(self.strategy)
 
 
 @dataclass(frozen=True)
@@ -382,6 +380,7 @@ class _StopState:
 
     name: str
     opt: Strategy
+    strategy: str = "dfp"                     #: the name of ``opt``'s strategy
     reason: ReinitReason = ReinitReason.STARTUP
     n_converged_seen: int = 0
     n_reinit_seen: int = 0
@@ -444,17 +443,23 @@ class CylinderController:
         self._last_pattern: PulsePatternUs | None = None
         self._n_events = 0                # events measured so far
         self._asked = False               # this cycle's pattern came from the optimisers
-        cfgs = {"opening": self.config.dfp_open, "closing": self.config.dfp_close}
         self._stops: dict[str, _StopState] = {}
         for name, _, _ in STOPS:
             r = np.asarray(self.config.trust_radius_s, float)
             st = _StopState(name, None, box_lo=-r, box_hi=r)        # type: ignore[arg-type]
-            dfp = cfgs[name]
-            st.opt = make_strategy(self.config.strategy, np.zeros(2), self._box(name, st),
-                                   mode=self._search_mode(), config=dfp, scale_s=dfp.scale_s,
-                                   initial_step=dfp.initial_step, max_step=dfp.max_step)
+            self._new_optimiser(st, self.config.strategy)
             self._stops[name] = st
         self.n_learned = 0
+
+    def _new_optimiser(self, st: _StopState, strategy: str) -> None:
+        """Give ``st`` a fresh optimiser of ``strategy`` at the table's start
+        (offset 0) in its current box; a peer of the DFP takes the DFP
+        tuning's scale and step limits (see :class:`ChannelConfig`)."""
+        dfp = self.config.dfp_open if st.name == "opening" else self.config.dfp_close
+        st.opt = make_strategy(strategy, np.zeros(2), self._box(st.name, st),
+                               mode=self._search_mode(), config=dfp, scale_s=dfp.scale_s,
+                               initial_step=dfp.initial_step, max_step=dfp.max_step)
+        st.strategy = strategy
 
     # -------------------------------------------------------------- state
 
@@ -477,6 +482,10 @@ class CylinderController:
     def op_measured(self) -> tuple[float, float, float]:
         """Last measured operating point (U [V], p [bar], T-estimate [deg C])."""
         return self._op
+
+    def strategy(self, stop: str) -> str:
+        """The name of the search strategy of ``stop`` ("opening"/"closing")."""
+        return self._stops[stop].strategy
 
     def optimiser(self, stop: str) -> Strategy:
         """The optimiser (search strategy) of ``stop`` ("opening"/"closing"); it works on
@@ -761,10 +770,7 @@ class CylinderController:
         """Pre-initialisation step (section 5.2): restart the optimiser(s)
         of ``stop`` (None = both) from the table at the measured operating
         point; ``reason`` is reported until the next reinitialisation."""
-        names = [stop] if stop is not None else [n for n, _, _ in STOPS]
-        for name in names:
-            if name not in self._stops:
-                raise ValueError(f"stop must be 'opening', 'closing' or None (got {name!r})")
+        for name in self._stop_names(stop):
             st = self._stops[name]
             r = np.asarray(self.config.trust_radius_s, float)
             st.box_lo, st.box_hi = -r, r
@@ -781,6 +787,29 @@ class CylinderController:
             st.reason = ReinitReason(reason)
             st.n_converged_seen = st.opt.n_converged
             st.n_reinit_seen = st.opt.n_reinit
+
+    def set_strategy(self, strategy: str, stop: str | None = None) -> None:
+        """Replace the optimiser(s) of ``stop`` (None = both) by fresh ones of
+        ``strategy`` (a name of ``STRATEGIES``) and restart them from the
+        table at the measured operating point as :meth:`reinit` does (reason
+        BENCH_REQUEST): the old search's points say nothing a new kind of
+        search could take over (a simplex, a GP's data, a DFP's Hessian
+        estimate), and the table is the start every strategy is benchmarked
+        from. ValueError (nothing changed) for an unknown name or stop."""
+        check_strategy(strategy)
+        names = self._stop_names(stop)
+        for name in names:
+            self._new_optimiser(self._stops[name], strategy)
+        for name in names:
+            self.reinit(ReinitReason.BENCH_REQUEST, name)
+
+    def _stop_names(self, stop: str | None) -> list[str]:
+        """The stops ``stop`` selects (None = both); ValueError for another name."""
+        if stop is None:
+            return [n for n, _, _ in STOPS]
+        if stop not in self._stops:
+            raise ValueError(f"stop must be 'opening', 'closing' or None (got {stop!r})")
+        return [stop]
 
     def set_mode(self, mode: ControlMode) -> None:
         """Switch the control mode. Entering closed loop restarts the

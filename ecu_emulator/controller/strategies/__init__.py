@@ -37,9 +37,11 @@ from .spsa import SPSAConfig, SPSAStrategy
 
 __all__ = ["DEFAULT_STRATEGY", "STRATEGIES", "BayesConfig", "LevelMonitor", "MonitorConfig",
            "NelderMeadConfig", "PeerConfig", "PeerStrategy", "SPSAConfig", "Strategy",
-           "make_strategy", "strategy_config"]
+           "check_strategy", "make_strategy", "strategy_config"]
 
-#: name -> (class, config class)
+#: name -> (class, config class). The order is the raw value of each name in
+#: the CAN contract (``CMD_Strategy``, ``cng_contract.SearchStrategy``): add
+#: a strategy at the end, together with its ``VAL_`` entry.
 STRATEGIES: dict[str, tuple[type, type[DFPConfig] | type[PeerConfig]]] = {
     "dfp": (DFPOptimiser, DFPConfig),
     "bayes": (BayesStrategy, BayesConfig),
@@ -81,6 +83,12 @@ def make_strategy(name: str, start: Vector, bounds, noise: float | None = None,
     if noise is not None:
         common["noise_sigma"] = float(noise)
     return cls(start, bounds, strategy_config(name, config, **common), mode)
+
+
+def check_strategy(name: str) -> str:
+    """``name`` if it is a strategy of :data:`STRATEGIES`, else ValueError naming them."""
+    _lookup(name)
+    return name
 
 
 def _lookup(name: str) -> tuple[type, type[DFPConfig] | type[PeerConfig]]:
