@@ -25,6 +25,7 @@ from e2e import p01
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from cng_contract import ContractError
 from ecu_emulator.can_node import REJECT_REASONS, CanNode, DbcContract, find_dbc
 from ecu_emulator.ecu_types import (
     ControlMode, CycleReport, CylinderReport, EcuStatus, OperatingPointCommand, OptimiserState,
@@ -656,6 +657,14 @@ def test_coil_temp_frame_reports_the_ecus_strategy_or_mixed(rig):
         bench.read()                      # frames sent before the change
         coil = [v for n, v in run(node, bench, 6) if n == "ECU_CoilTemp"]
         assert coil and {str(v["OptStrategy"]) for v in coil} == {seen}
+
+
+def test_node_refuses_a_contract_whose_strategies_are_not_the_registry(contract, monkeypatch):
+    from ecu_emulator.controller.strategies import STRATEGIES
+    monkeypatch.setitem(STRATEGIES, "cmaes", STRATEGIES["spsa"])     # one the DBC lacks
+    with can.Bus(interface="virtual", channel=f"node-{uuid.uuid4().hex}") as bus:
+        with pytest.raises(ContractError, match="cmaes"):
+            CanNode(SpyEcu(), bus, contract=contract, clock="emulated")
 
 
 def test_unknown_strategy_value_is_counted_and_rejected_never_applied(rig):

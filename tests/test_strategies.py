@@ -162,3 +162,37 @@ def test_ecu_and_cli_select_a_strategy_by_name():
     assert ns.strategy == "bayes"
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--strategy", "newton"])
+
+
+def test_ecu_switches_strategy_at_run_time_per_cylinder_and_stop():
+    ecu = Ecu(EcuConfig(n_cylinders=2, firing_order=(1, 2)))
+    for _ in range(6):
+        ecu.step()
+    ctrl = ecu.controller
+    assert ecu.strategy == "dfp"
+    ecu.set_strategy("spsa", cylinder=2, stop="closing")
+    assert ecu.strategy == "mixed"
+    new = ctrl(2).optimiser("closing")
+    assert type(new).__name__ == "SPSAStrategy" and ctrl(2).strategy("closing") == "spsa"
+    assert type(ctrl(2).optimiser("opening")).__name__ == "DFPOptimiser"
+    # started from the table as a reinitialisation: offset 0, reason bench_request
+    assert np.allclose(new.best_y, 0.0) and new.iteration == 0
+    assert ctrl(2).reinit_reason("closing") is ReinitReason.BENCH_REQUEST
+    assert ctrl(2).reinit_reason("opening") is not ReinitReason.BENCH_REQUEST
+    for _ in range(4):
+        ecu.step()
+    assert ctrl(2).optimiser("closing") is new and new.n_measurements >= 4   # it runs
+    # unknown names and stops change nothing; the safe state refuses
+    for bad in ({"strategy": "newton"}, {"strategy": "bayes", "stop": "seat"},
+                {"strategy": "bayes", "cylinder": 3}):
+        with pytest.raises(ValueError):
+            ecu.set_strategy(**bad)
+    assert ecu.strategy == "mixed" and ctrl(2).optimiser("closing") is new
+    ecu.enter_safe_state("test")
+    with pytest.raises(RuntimeError, match="safe state"):
+        ecu.set_strategy("bayes")
+    ecu.leave_safe_state()
+    for name in STRATEGIES:
+        ecu.set_strategy(name)
+        assert ecu.strategy == name
+        assert {ctrl(c).strategy(s) for c in (1, 2) for s in ("opening", "closing")} == {name}
