@@ -46,9 +46,13 @@ Reactions (the documented behaviour of this ECU):
   ``CMD_Stop``, like ``reinit``: each optimiser is its own search, so one
   cylinder or stop may try another strategy beside the rest on the same
   bench (``Ecu.set_strategy``: fresh optimisers of ``CMD_Strategy``'s kind,
-  restarted from the table, reason ``bench_request``). A ``CMD_Strategy``
-  outside its value table is ``out_of_range`` and ``rejected_invalid`` as
-  above. In safe state ``reinit``, ``set_mode`` and ``set_strategy`` are
+  restarted from the table, reason ``bench_request``). A strategy whose
+  libraries are not loaded yet (scikit-learn for ``bayes``, about 1 s) is
+  acknowledged ``accepted`` at once and switched between two engine cycles
+  once they are, in the order received (the report's ``OptStrategy`` shows
+  when); entering the safe state drops a switch still waiting. A
+  ``CMD_Strategy`` outside its value table is ``out_of_range`` and
+  ``rejected_invalid`` as above. In safe state ``reinit``, ``set_mode`` and ``set_strategy`` are
   ``rejected_state``; ``none`` and ``clear_faults`` are always accepted.
 - ``BENCH_ManualPattern`` has no sequence number, so its result is
   acknowledged through the next ``BENCH_Command``: a command with
@@ -100,6 +104,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -123,7 +128,7 @@ from cng_contract import (
     find_dbc,
 )
 
-from .controller.strategies import STRATEGIES
+from .controller.strategies import STRATEGIES, libraries_ready
 from .ecu_types import (
     ControlMode,
     CycleReport,
@@ -238,6 +243,8 @@ class CanNode:
 
         self._ack_seq = 0
         self._ack_result = AckResult.NONE
+        #: accepted set_strategy commands waiting for their libraries (name, cylinder, stop)
+        self._strategy_queue: deque[tuple[str, int | None, str | None]] = deque()
         self._ack_pending = False
         self._last_event_status: float | None = None
         self._manual_result: AckResult | None = None
@@ -565,11 +572,34 @@ class CanNode:
         if action is CommandAction.REINIT:
             return self._call(self.ecu.request_reinit, cylinder, stop_name)
         if action is CommandAction.SET_STRATEGY:
-            return self._call(self.ecu.set_strategy, strategy.label, cylinder, stop_name)
+            return self._set_strategy(strategy.label, cylinder, stop_name)
         result = self._call(self.ecu.set_mode, mode)
         if result is AckResult.ACCEPTED:
             self._mode = mode
         return result
+
+    def _set_strategy(self, name: str, cylinder: int | None, stop: str | None) -> AckResult:
+        """Switch now if the strategy's libraries are loaded and no earlier
+        switch waits; else accept now and switch between two engine cycles once
+        they are (:meth:`_switch_waiting_strategies`), in the order received.
+        Why: scikit-learn (``bayes``) takes about 1 s to import, longer than a
+        bench waits for an acknowledge, and the ECU would skip its cycles
+        meanwhile. Everything the command names is already valid here."""
+        if self._strategy_queue or not libraries_ready(name):
+            self._strategy_queue.append((name, cylinder, stop))
+            log.info("strategy %s: accepted, switching once its libraries are loaded", name)
+            return AckResult.ACCEPTED
+        return self._call(self.ecu.set_strategy, name, cylinder, stop)
+
+    def _switch_waiting_strategies(self) -> None:
+        """Apply waiting strategy switches whose libraries are now loaded, in order."""
+        while self._strategy_queue and libraries_ready(self._strategy_queue[0][0]):
+            name, cylinder, stop = self._strategy_queue.popleft()
+            try:
+                self.ecu.set_strategy(name, cylinder, stop)
+            except (ImportError, ValueError, RuntimeError) as exc:
+                log.error("strategy %s for cylinder %s, stop %s not switched: %s",
+                          name, cylinder or "all", stop or "both", exc)
 
     def _call(self, fn: Callable[..., Any], *args: Any) -> AckResult:
         try:
@@ -644,6 +674,10 @@ class CanNode:
                 self._call(self.ecu.set_manual_pattern, None, None)
             self.ecu.enter_safe_state(reason)
             self.in_safe_state = True
+            if self._strategy_queue:    # accepted before, refused in the safe state
+                log.warning("safe state: %d waiting strategy switch(es) dropped",
+                            len(self._strategy_queue))
+                self._strategy_queue.clear()
             self._manual = [False] * self.n_cylinders
             self.stats.safe_state_entries += 1
             log.warning("safe state (%s): table values only, manual overrides dropped", reason)
@@ -662,6 +696,7 @@ class CanNode:
             self._t_emu += self.idle_tick_s
             return None
         period = float(self.ecu.cycle_period_s)
+        self._switch_waiting_strategies()
         report = self.ecu.step()
         self._t_emu += period
         self.stats.cycles += 1

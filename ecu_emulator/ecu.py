@@ -33,7 +33,7 @@ import numpy as np
 from .controller.acquisition import Acquisition, AcquisitionConfig
 from .controller.channel import (BaseTable, ChannelConfig, CylinderController, SafeLimits,
                                  default_table_path)
-from .controller.strategies import STRATEGIES, check_strategy
+from .controller.strategies import check_strategy
 from .controller.supervisor import Decision, FuzzySupervisor, SupervisorConfig, SupervisorInput
 from .ecu_types import (ControlMode, CycleReport, CylinderReport, EcuStatus,
                         OperatingPointCommand, PulsePatternUs, ReinitReason)
@@ -542,14 +542,11 @@ def warm_up(config: EcuConfig | None = None) -> float:
     cached on disk after the first run) by stepping a throwaway :class:`Ecu`
     once; returns the seconds it took. Call it before a bus goes live: on a cold cache the first engine
     cycle takes several seconds, and a node blocked that long looks like an
-    ECU that does not answer. Every search strategy is built once too, so
-    that a ``set_strategy`` at run time does not import its libraries in the
-    middle of an engine cycle (scikit-learn for ``bayes``: about 1 s)."""
+    ECU that does not answer. (A strategy's slow imports are not done here:
+    the CAN node loads them in the background when a bench asks for the
+    strategy, ``controller.strategies.libraries_ready``.)"""
     t0 = time.monotonic()
-    ecu = Ecu(config)
-    ecu.step()
-    for name in STRATEGIES:
-        ecu.set_strategy(name)
+    Ecu(config).step()
     return time.monotonic() - t0
 
 

@@ -196,3 +196,26 @@ def test_ecu_switches_strategy_at_run_time_per_cylinder_and_stop():
         ecu.set_strategy(name)
         assert ecu.strategy == name
         assert {ctrl(c).strategy(s) for c in (1, 2) for s in ("opening", "closing")} == {name}
+
+
+def test_slow_libraries_load_in_the_background_and_only_when_asked():
+    """A fresh process: importing the strategies (and the ECU) does not import
+    scikit-learn; ``libraries_ready("bayes")`` is False at first and starts the
+    import on another thread, True once it has ended; DFP is ready at once."""
+    import subprocess
+    import sys
+    probe = (
+        "import sys, threading\n"
+        "from ecu_emulator.ecu import Ecu\n"
+        "from ecu_emulator.controller.strategies import libraries_ready\n"
+        "assert 'sklearn' not in sys.modules, 'imported before it was asked for'\n"
+        "assert libraries_ready('dfp')\n"
+        "assert not libraries_ready('bayes')\n"
+        "loader = next(t for t in threading.enumerate() if t.name == 'import-bayes')\n"
+        "loader.join(120)\n"
+        "assert libraries_ready('bayes')\n"
+        "assert 'sklearn.gaussian_process.kernels' in sys.modules\n"
+        "print('ok')\n")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr

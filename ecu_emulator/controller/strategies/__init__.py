@@ -27,6 +27,9 @@ may change the order.
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import logging
+import threading
 
 from ..dfp import DFPConfig, DFPOptimiser, SearchMode, Vector
 from .base import PeerConfig, PeerStrategy
@@ -37,7 +40,9 @@ from .spsa import SPSAConfig, SPSAStrategy
 
 __all__ = ["DEFAULT_STRATEGY", "STRATEGIES", "BayesConfig", "LevelMonitor", "MonitorConfig",
            "NelderMeadConfig", "PeerConfig", "PeerStrategy", "SPSAConfig", "Strategy",
-           "check_strategy", "make_strategy", "strategy_config"]
+           "check_strategy", "libraries_ready", "make_strategy", "strategy_config"]
+
+log = logging.getLogger(__name__)
 
 #: name -> (class, config class). The order is the raw value of each name in
 #: the CAN contract (``CMD_Strategy``, ``cng_contract.SearchStrategy``): add
@@ -50,6 +55,16 @@ STRATEGIES: dict[str, tuple[type, type[DFPConfig] | type[PeerConfig]]] = {
 }
 
 DEFAULT_STRATEGY = "dfp"
+
+#: Libraries a strategy builds on that take long to import (scikit-learn's
+#: Gaussian processes: about 1 s here, 25 engine cycles at 3000 rpm), see
+#: :func:`libraries_ready`. Not imported before a strategy needs them, so
+#: that a process that never uses it does not pay for them.
+SLOW_IMPORTS: dict[str, tuple[str, ...]] = {
+    "bayes": ("sklearn.gaussian_process", "sklearn.gaussian_process.kernels"),
+}
+
+_loaders: dict[str, threading.Thread] = {}
 
 #: Any of the strategy classes (they share the calling convention).
 Strategy = DFPOptimiser | PeerStrategy
@@ -83,6 +98,32 @@ def make_strategy(name: str, start: Vector, bounds, noise: float | None = None,
     if noise is not None:
         common["noise_sigma"] = float(noise)
     return cls(start, bounds, strategy_config(name, config, **common), mode)
+
+
+def libraries_ready(name: str) -> bool:
+    """True when strategy ``name`` can be built without a slow import on the
+    caller's thread (see :data:`SLOW_IMPORTS`). Otherwise its libraries are
+    imported on a daemon thread, started by the first call, and this is False
+    until that thread has ended. A real-time caller (the CAN node) asks this
+    instead of blocking its engine cycles on an import; an import that fails
+    leaves the error to the build (``make_strategy``)."""
+    modules = SLOW_IMPORTS.get(check_strategy(name), ())
+    loader = _loaders.get(name)
+    if loader is None:
+        if not modules:
+            return True
+        loader = _loaders[name] = threading.Thread(
+            target=_import_all, args=(modules,), name=f"import-{name}", daemon=True)
+        loader.start()
+    return not loader.is_alive()
+
+
+def _import_all(modules: tuple[str, ...]) -> None:
+    try:
+        for module in modules:
+            importlib.import_module(module)
+    except ImportError as exc:      # reported again, with its traceback, by the build
+        log.error("could not import %s: %s", module, exc)
 
 
 def check_strategy(name: str) -> str:
