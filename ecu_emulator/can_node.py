@@ -41,9 +41,19 @@ Reactions (the documented behaviour of this ECU):
   A command frame that passes the E2E check but carries an out-of-range value
   is counted (``out_of_range``) *and* acknowledged ``rejected_invalid``.
   ``set_mode`` applies to all cylinders and both stops (``CMD_Target`` must be
-  ``all`` and ``CMD_Stop`` ``both``, else ``rejected_invalid``). In safe state
-  ``reinit`` and ``set_mode`` are ``rejected_state``; ``none`` and
-  ``clear_faults`` are always accepted.
+  ``all`` and ``CMD_Stop`` ``both``, else ``rejected_invalid``).
+  ``set_strategy`` applies to the cylinder(s) and stop(s) of ``CMD_Target`` /
+  ``CMD_Stop``, like ``reinit``: each optimiser is its own search, so one
+  cylinder or stop may try another strategy beside the rest on the same
+  bench (``Ecu.set_strategy``: fresh optimisers of ``CMD_Strategy``'s kind,
+  restarted from the table, reason ``bench_request``). A strategy whose
+  libraries are not loaded yet (scikit-learn for ``bayes``, about 1 s) is
+  acknowledged ``accepted`` at once and switched between two engine cycles
+  once they are, in the order received (the report's ``OptStrategy`` shows
+  when); entering the safe state drops a switch still waiting. A
+  ``CMD_Strategy`` outside its value table is ``out_of_range`` and
+  ``rejected_invalid`` as above. In safe state ``reinit``, ``set_mode`` and ``set_strategy`` are
+  ``rejected_state``; ``none`` and ``clear_faults`` are always accepted.
 - ``BENCH_ManualPattern`` has no sequence number, so its result is
   acknowledged through the next ``BENCH_Command``: a command with
   ``CMD_Action = none`` is acknowledged with the result of the latest
@@ -66,7 +76,8 @@ Reactions (the documented behaviour of this ECU):
 Transmit path (ECU -> bench): after every engine cycle the four per-injection
 frames per cylinder in firing order (``ECU_PulsePattern``, ``ECU_Energy``,
 ``ECU_EnergyTrue`` unless disabled, ``ECU_OptimiserState``); ``ECU_Status``,
-``ECU_CoilTemp`` and ``ECU_RejectCounters`` (pages alternating) on their
+``ECU_CoilTemp`` (with ``OptStrategy``, the ``Ecu.strategy``) and
+``ECU_RejectCounters`` (pages alternating) on their
 ``GenMsgCycleTime`` in *emulated* engine time (in fast mode one engine cycle
 may span several cycle times: each message is then sent once, never in a
 burst), and at least once per ``GenMsgCycleTime`` of the bench-facing clock
@@ -93,6 +104,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -108,12 +120,15 @@ from cng_contract import (
     CommandStop,
     Contract,
     EcuState,
+    ContractError,
     MessageSpec,
     Receiver,
+    SearchStrategy,
     StatusMode,
     find_dbc,
 )
 
+from .controller.strategies import STRATEGIES, libraries_ready
 from .ecu_types import (
     ControlMode,
     CycleReport,
@@ -201,6 +216,7 @@ class CanNode:
         self.n_cylinders = int(ecu.n_cylinders)
 
         self._t_emu = 0.0
+        _check_strategy_table()
         self._receiver = Receiver(c, "BENCH")
         self._flood = {fid: _FloodState() for fid in self._receiver.frame_ids}
         self._tx_counter = {spec.frame_id: 0 for spec in c.by_id.values() if spec.sender == "ECU"}
@@ -227,6 +243,8 @@ class CanNode:
 
         self._ack_seq = 0
         self._ack_result = AckResult.NONE
+        #: accepted set_strategy commands waiting for their libraries (name, cylinder, stop)
+        self._strategy_queue: deque[tuple[str, int | None, str | None]] = deque()
         self._ack_pending = False
         self._last_event_status: float | None = None
         self._manual_result: AckResult | None = None
@@ -526,17 +544,18 @@ class CanNode:
         cylinder = None if target == 0 else target
         stop = CommandStop(int(values["CMD_Stop"]))
         mode = ControlMode(int(values["CMD_Mode"]))
+        strategy = SearchStrategy(int(values["CMD_Strategy"]))
         if cylinder is not None and cylinder > self.n_cylinders:
             result = AckResult.REJECTED_INVALID
         else:
-            result = self._execute(action, cylinder, stop, mode)
+            result = self._execute(action, cylinder, stop, mode, strategy)
         self._manual_result = None
-        log.info("command seq %d %s target %d stop %s mode %s -> %s", seq, action.label,
-                 target, stop.label, mode.label, result.label)
+        log.info("command seq %d %s target %d stop %s mode %s strategy %s -> %s", seq,
+                 action.label, target, stop.label, mode.label, strategy.label, result.label)
         self._ack(seq, result)
 
     def _execute(self, action: CommandAction, cylinder: int | None, stop: CommandStop,
-                 mode: ControlMode) -> AckResult:
+                 mode: ControlMode, strategy: SearchStrategy) -> AckResult:
         """Run one command (cylinder already checked); its acknowledge result."""
         stop_name = None if stop is CommandStop.BOTH else stop.label
         if action is CommandAction.NONE:      # the fence of a manual pattern
@@ -552,10 +571,35 @@ class CanNode:
             return AckResult.REJECTED_STATE
         if action is CommandAction.REINIT:
             return self._call(self.ecu.request_reinit, cylinder, stop_name)
+        if action is CommandAction.SET_STRATEGY:
+            return self._set_strategy(strategy.label, cylinder, stop_name)
         result = self._call(self.ecu.set_mode, mode)
         if result is AckResult.ACCEPTED:
             self._mode = mode
         return result
+
+    def _set_strategy(self, name: str, cylinder: int | None, stop: str | None) -> AckResult:
+        """Switch now if the strategy's libraries are loaded and no earlier
+        switch waits; else accept now and switch between two engine cycles once
+        they are (:meth:`_switch_waiting_strategies`), in the order received.
+        Why: scikit-learn (``bayes``) takes about 1 s to import, longer than a
+        bench waits for an acknowledge, and the ECU would skip its cycles
+        meanwhile. Everything the command names is already valid here."""
+        if self._strategy_queue or not libraries_ready(name):
+            self._strategy_queue.append((name, cylinder, stop))
+            log.info("strategy %s: accepted, switching once its libraries are loaded", name)
+            return AckResult.ACCEPTED
+        return self._call(self.ecu.set_strategy, name, cylinder, stop)
+
+    def _switch_waiting_strategies(self) -> None:
+        """Apply waiting strategy switches whose libraries are now loaded, in order."""
+        while self._strategy_queue and libraries_ready(self._strategy_queue[0][0]):
+            name, cylinder, stop = self._strategy_queue.popleft()
+            try:
+                self.ecu.set_strategy(name, cylinder, stop)
+            except (ImportError, ValueError, RuntimeError) as exc:
+                log.error("strategy %s for cylinder %s, stop %s not switched: %s",
+                          name, cylinder or "all", stop or "both", exc)
 
     def _call(self, fn: Callable[..., Any], *args: Any) -> AckResult:
         try:
@@ -630,6 +674,10 @@ class CanNode:
                 self._call(self.ecu.set_manual_pattern, None, None)
             self.ecu.enter_safe_state(reason)
             self.in_safe_state = True
+            if self._strategy_queue:    # accepted before, refused in the safe state
+                log.warning("safe state: %d waiting strategy switch(es) dropped",
+                            len(self._strategy_queue))
+                self._strategy_queue.clear()
             self._manual = [False] * self.n_cylinders
             self.stats.safe_state_entries += 1
             log.warning("safe state (%s): table values only, manual overrides dropped", reason)
@@ -648,6 +696,7 @@ class CanNode:
             self._t_emu += self.idle_tick_s
             return None
         period = float(self.ecu.cycle_period_s)
+        self._switch_waiting_strategies()
         report = self.ecu.step()
         self._t_emu += period
         self.stats.cycles += 1
@@ -713,7 +762,7 @@ class CanNode:
         if name == "ECU_Status":
             self._send(name, self.status_values())
         elif name == "ECU_CoilTemp":
-            values = {}
+            values: dict[str, Any] = {"OptStrategy": self.ecu.strategy}
             for i, temp in self._coil_by_cyl.items():
                 values[f"T_coil_est_cyl{i}_degC"] = temp
             self._send(name, values)
@@ -758,6 +807,15 @@ class CanNode:
             return
         self._tx_counter[spec.frame_id] = (counter + 1) % 15
         self.stats.frames_tx += 1
+
+
+def _check_strategy_table() -> None:
+    """The contract's ``CMD_Strategy`` table must be the strategy registry, in
+    its order (one list: the raw value of a name is its place there)."""
+    labels = [m.label for m in SearchStrategy]
+    if labels != list(STRATEGIES):
+        raise ContractError(f"CMD_Strategy values {labels} are not the ECU's strategies "
+                            f"{list(STRATEGIES)} (controller.strategies.STRATEGIES)")
 
 
 def _energy(w: float) -> float:

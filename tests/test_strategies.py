@@ -162,3 +162,60 @@ def test_ecu_and_cli_select_a_strategy_by_name():
     assert ns.strategy == "bayes"
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--strategy", "newton"])
+
+
+def test_ecu_switches_strategy_at_run_time_per_cylinder_and_stop():
+    ecu = Ecu(EcuConfig(n_cylinders=2, firing_order=(1, 2)))
+    for _ in range(6):
+        ecu.step()
+    ctrl = ecu.controller
+    assert ecu.strategy == "dfp"
+    ecu.set_strategy("spsa", cylinder=2, stop="closing")
+    assert ecu.strategy == "mixed"
+    new = ctrl(2).optimiser("closing")
+    assert type(new).__name__ == "SPSAStrategy" and ctrl(2).strategy("closing") == "spsa"
+    assert type(ctrl(2).optimiser("opening")).__name__ == "DFPOptimiser"
+    # started from the table as a reinitialisation: offset 0, reason bench_request
+    assert np.allclose(new.best_y, 0.0) and new.iteration == 0
+    assert ctrl(2).reinit_reason("closing") is ReinitReason.BENCH_REQUEST
+    assert ctrl(2).reinit_reason("opening") is not ReinitReason.BENCH_REQUEST
+    for _ in range(4):
+        ecu.step()
+    assert ctrl(2).optimiser("closing") is new and new.n_measurements >= 4   # it runs
+    # unknown names and stops change nothing; the safe state refuses
+    for bad in ({"strategy": "newton"}, {"strategy": "bayes", "stop": "seat"},
+                {"strategy": "bayes", "cylinder": 3}):
+        with pytest.raises(ValueError):
+            ecu.set_strategy(**bad)
+    assert ecu.strategy == "mixed" and ctrl(2).optimiser("closing") is new
+    ecu.enter_safe_state("test")
+    with pytest.raises(RuntimeError, match="safe state"):
+        ecu.set_strategy("bayes")
+    ecu.leave_safe_state()
+    for name in STRATEGIES:
+        ecu.set_strategy(name)
+        assert ecu.strategy == name
+        assert {ctrl(c).strategy(s) for c in (1, 2) for s in ("opening", "closing")} == {name}
+
+
+def test_slow_libraries_load_in_the_background_and_only_when_asked():
+    """A fresh process: importing the strategies (and the ECU) does not import
+    scikit-learn; ``libraries_ready("bayes")`` is False at first and starts the
+    import on another thread, True once it has ended; DFP is ready at once."""
+    import subprocess
+    import sys
+    probe = (
+        "import sys, threading\n"
+        "from ecu_emulator.ecu import Ecu\n"
+        "from ecu_emulator.controller.strategies import libraries_ready\n"
+        "assert 'sklearn' not in sys.modules, 'imported before it was asked for'\n"
+        "assert libraries_ready('dfp')\n"
+        "assert not libraries_ready('bayes')\n"
+        "loader = next(t for t in threading.enumerate() if t.name == 'import-bayes')\n"
+        "loader.join(120)\n"
+        "assert libraries_ready('bayes')\n"
+        "assert 'sklearn.gaussian_process.kernels' in sys.modules\n"
+        "print('ok')\n")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
