@@ -19,7 +19,7 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ecu_emulator.plant import Trace, simulate_batch
+from ecu_emulator.plant import Trace, simulate_batch, simulate_batch_driven
 
 from .events import EventSetup
 from .model import ModelSpace
@@ -125,7 +125,12 @@ def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
             pats.append(s.pattern)
         effects = built[members[0][0]][1]
         with _watched(f"{len(plist)} events, effects {[e.name for e in effects] or 'none'}"):
-            traces = simulate_batch(plist, ops, pats, effects=effects, sample_rate_hz=key[2])
+            if space.drive == "recorded":
+                volts = [setups[e].drive_voltage for _, e in members]
+                traces = simulate_batch_driven(plist, ops, pats, volts, effects=effects,
+                                               sample_rate_hz=key[2])
+            else:
+                traces = simulate_batch(plist, ops, pats, effects=effects, sample_rate_hz=key[2])
         for (k, e), tr in zip(members, traces):
             s = setups[e]
             out[k][e] = Prediction(sample_trace(tr, s, tr.i_coil_A),

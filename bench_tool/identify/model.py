@@ -263,10 +263,14 @@ class ModelSpace:
     free: tuple[str, ...]
     preset: str = "injector"
     notes: list[str] = field(default_factory=list)
+    #: ``recorded``: the coil is driven with the recorded terminal voltage (the
+    #: power stage plays no part); ``pattern``: the modelled power stage is
+    #: driven with the drive pattern read from the record
+    drive: str = "recorded"
 
     def copy(self) -> "ModelSpace":
         return ModelSpace(self.base, dict(self.specs), dict(self.values), tuple(self.free),
-                          self.preset, list(self.notes))
+                          self.preset, list(self.notes), self.drive)
 
     # --- effects
     @property

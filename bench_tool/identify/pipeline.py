@@ -33,6 +33,8 @@ from .candidates import (CandidateOptions, CandidateResult, accept, compare, rej
                          test_candidate)
 from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, score_tests
 from .events import EventSetup, setup_event
+from .basefit import fit_base
+from .initial import initialise
 from .fit import FitResult, Objective, Progress, Weights, fit, identifiable, jacobian
 from .measurement import Measurement, read_measurement
 from .metrics import lift_plateau, noise_sigma
@@ -316,7 +318,7 @@ def identify(files: Sequence[str | Path], validate: Sequence[str | Path] = (),
     if not use_lift:
         notes.append("no lift recorded: fitted on the coil current only")
     weights = estimate_weights(train_setups)
-    notes += initialise_from_data(space, train_setups, train_masks)
+    notes += initialise(space, train_setups, train_masks, weights.sigma_i_A, weights.sigma_x_m)
     train = Objective(space, train_setups, weights, use_lift, train_masks)
     val = Objective(space, val_setups, weights, use_lift, val_masks)
 
@@ -333,8 +335,11 @@ def identify(files: Sequence[str | Path], validate: Sequence[str | Path] = (),
                                    f"{space.specs[name].unit} ({why})"
         # --- baseline: the paper's model
         prior_values = {n: space.values[n] for n in keep}
-        base_fit = fit(train, keep, max_iter=opts.max_iter, progress=progress,
-                       label="fit: paper's model")
+        base = fit_base(train, keep, max_iter=opts.max_iter, progress=progress)
+        space = base.space
+        val.space = space
+        base_fit = base.fit
+        notes += base.notes
         before = _state(space, base_fit, val, val_setups, val_masks, weights, train)
         current = before
         candidates: list[CandidateResult] = []

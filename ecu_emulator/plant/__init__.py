@@ -14,12 +14,12 @@ from .materials import BHCurve, saturating_curve
 from .parameters import (CoilParameters, InjectorParameters, MagneticParameters,
                          MechanicalParameters, OperatingPoint, PowerStageParameters,
                          default_injector)
-from .simulate import Impact, Trace, simulate_batch, simulate_event
+from .simulate import Impact, Trace, simulate_batch, simulate_batch_driven, simulate_event
 
 __all__ = [
     "BHCurve", "BrakePulse", "CoilParameters", "DrivePattern", "DriveState", "EFFECTS",
     "Effect", "EnergyWindow", "Impact", "InjectorParameters", "MagneticParameters",
     "MechanicalParameters", "OperatingPoint", "PowerStageParameters", "Trace",
     "bouncing_energy", "default_injector", "make_effect", "saturating_curve",
-    "simulate_batch", "simulate_event",
+    "simulate_batch", "simulate_batch_driven", "simulate_event",
 ]

@@ -65,6 +65,10 @@ P_GAS_LIFT = 29       # fraction of the gas force lost at full lift [-]
 P_IMPACT = 30         # velocity dependence of restitution [-]
 N_SLOTS = 31
 
+#: drive state of the voltage-driven mode: the coil sees the recorded terminal
+#: voltage (edge_u of each edge interval), not a modelled power stage
+RECORDED = 3
+
 # contact modes
 FREE = 0
 AT_SEAT = 1
@@ -181,7 +185,8 @@ def electrics(P, D, drive, theta0):
     inv_n = D[D_INV_N]
     ke = P[P_EDDY]
     r = P[P_R_COIL]
-    if drive == 1:
+    if drive == 1 or drive == RECORDED:
+        # RECORDED: P_U_SUPPLY holds the recorded terminal voltage of this interval
         u_src, r_tot = P[P_U_SUPPLY], r
     elif drive == 2:
         u_src, r_tot = P[P_U_SENSE], r + P[P_R_SENSE]
@@ -194,6 +199,11 @@ def electrics(P, D, drive, theta0):
     i = (theta0 + ke * dphi) * inv_n
     if drive == 1:
         u = u_src
+    elif drive == RECORDED:
+        u = u_src
+        if u_src < 0.0 and i <= 0.0:   # a negative terminal voltage with no current: the
+            dphi = 0.0                 # clamp diode blocks (open circuit, flux held)
+            i = 0.0
     elif drive == 2:
         u = u_src - P[P_R_SENSE] * i
         if u < -P[P_U_CLAMP]:     # sense resistor would demand more: the clamp conducts
@@ -251,7 +261,8 @@ def _rk4(P, D, bh, b_max, drive, mode, play, phi, x, v, h):
     phi1 = phi + h / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p)
     x1 = x + h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
     v1 = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-    if drive == 0 and phi1 < 0.0:   # current reached zero inside the step
+    if (drive == 0 or (drive == RECORDED and P[P_U_SUPPLY] < 0.0)) and phi1 < 0.0:
+        # current reached zero inside the step
         phi1 = 0.0
     return phi1, x1, v1
 
@@ -335,6 +346,16 @@ def simulate_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
     it rests at a stop (then only the smooth flux equation is integrated).
     Returns the number of impacts (may exceed MAX_IMPACTS; only the first are stored).
     """
+    return integrate(P, bh, b_max, edge_t, edge_s, np.empty(0), n_edges, n_samples, sample_dt,
+                     dt_free, dt_rest, out, impacts)
+
+
+@njit(cache=True)
+def integrate(P, bh, b_max, edge_t, edge_s, edge_u, n_edges, n_samples, sample_dt, dt_free,
+              dt_rest, out, impacts):
+    """``simulate_kernel`` with optional edge voltages: when ``edge_u`` is not empty, the
+    voltage source P[P_U_SUPPLY] is set to ``edge_u[k]`` from edge k on (the voltage-driven
+    mode, drive state RECORDED; P is changed in place)."""
     stroke = P[P_STROKE]
     D = derived_constants(P, bh, b_max)
     phi = 0.0
@@ -346,6 +367,9 @@ def simulate_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
     k_edge = 0
     drive = edge_s[0]
     t_next_edge = edge_t[1] if n_edges > 1 else 1e30
+    driven = edge_u.size > 0
+    if driven:
+        P[P_U_SUPPLY] = edge_u[0]
     n_imp = 0
     eps_t = 1e-13
 
@@ -441,6 +465,8 @@ def simulate_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
                 t = t_next_edge
                 k_edge += 1
                 drive = edge_s[k_edge]
+                if driven:
+                    P[P_U_SUPPLY] = edge_u[k_edge]
                 t_next_edge = edge_t[k_edge + 1] if k_edge + 1 < n_edges else 1e30
         t = t_target
         _, _, _, i, u, _ = derivatives(P, D, bh, b_max, drive, mode, play, phi, x, v)
@@ -454,10 +480,10 @@ def simulate_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
 
 
 @njit(cache=True, parallel=True)
-def simulate_batch_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt, dt_free,
-                          dt_rest, out, impacts, n_impacts):
-    """``simulate_kernel`` over many events (rows of every per-event array) on all cores."""
+def simulate_batch_kernel(P, bh, b_max, edge_t, edge_s, edge_u, n_edges, n_samples, sample_dt,
+                          dt_free, dt_rest, out, impacts, n_impacts):
+    """``integrate`` over many events (rows of every per-event array) on all cores
+    (``edge_u`` with 0 columns: the modelled power stage)."""
     for e in prange(P.shape[0]):
-        n_impacts[e] = simulate_kernel(P[e], bh, b_max, edge_t[e], edge_s[e], n_edges[e],
-                                       n_samples[e], sample_dt, dt_free, dt_rest, out[e],
-                                       impacts[e])
+        n_impacts[e] = integrate(P[e], bh, b_max, edge_t[e], edge_s[e], edge_u[e], n_edges[e],
+                                 n_samples[e], sample_dt, dt_free, dt_rest, out[e], impacts[e])

@@ -160,29 +160,78 @@ def simulate_batch(params: InjectorParameters | Sequence[InjectorParameters],
     ``params`` and ``patterns`` are either one value for all events or one per
     event. All events share the B-H curves of the first parameter set.
     """
-    n_ev = len(ops)
+    plist, pats = _per_event(params, patterns, len(ops))
+    edges = [pat.edges(pp.power_stage.sense_stage) for pp, pat in zip(plist, pats)]
+    return _run_batch(plist, ops, pats, edges, None, tuple(effects), sample_rate_hz, dt_free_s,
+                      dt_rest_s)
+
+
+def simulate_batch_driven(params: InjectorParameters | Sequence[InjectorParameters],
+                          ops: Sequence[OperatingPoint],
+                          patterns: DrivePattern | Sequence[DrivePattern],
+                          voltages: Sequence[tuple[np.ndarray, np.ndarray]],
+                          effects: Iterable[Effect] = (), sample_rate_hz: float = SAMPLE_RATE_HZ,
+                          dt_free_s: float = DT_FREE_S,
+                          dt_rest_s: float = DT_REST_S) -> list[Trace]:
+    """The voltage-driven mode: each event's coil sees a recorded terminal voltage.
+
+    ``voltages[e] = (t_s, u_V)``: the voltage is ``u_V[j]`` from ``t_s[j]`` to
+    ``t_s[j + 1]`` (``t_s[0]`` = 0, increasing), as the paper's flux observer
+    integrates the measured coil voltage. The power stage's parameters play no
+    part, except that a negative voltage drives no negative current (the clamp
+    diode blocks). The pattern only gives the record length and the switch-off
+    time (``Trace.t_off_s``). Results of :func:`simulate_batch` are unchanged
+    by this mode (it is a separate entry point of the same integrator).
+    """
+    plist, pats = _per_event(params, patterns, len(ops))
+    if len(voltages) != len(ops):
+        raise ValueError("voltages must be one (t_s, u_V) pair per operating point")
+    edges, volts = [], []
+    for t, u in voltages:
+        t = np.asarray(t, float)
+        u = np.asarray(u, float)
+        if t.ndim != 1 or t.shape != u.shape or t.size < 1 or t[0] != 0.0:
+            raise ValueError("a recorded voltage needs equal-length 1-D t_s and u_V from t_s = 0")
+        if np.any(np.diff(t) <= 0) or not np.all(np.isfinite(u)):
+            raise ValueError("recorded voltage: t_s must increase and u_V be finite")
+        edges.append((t, np.full(t.size, k.RECORDED, dtype=np.int64)))
+        volts.append(u)
+    return _run_batch(plist, ops, pats, edges, volts, tuple(effects), sample_rate_hz, dt_free_s,
+                      dt_rest_s)
+
+
+def _per_event(params, patterns, n_ev: int) -> tuple[list, list]:
     plist = list(params) if isinstance(params, Sequence) else [params] * n_ev
     pats = list(patterns) if isinstance(patterns, Sequence) else [patterns] * n_ev
     if len(plist) != n_ev or len(pats) != n_ev:
         raise ValueError("params and patterns must be one value or one per operating point")
-    effects = tuple(effects)
+    return plist, pats
+
+
+def _run_batch(plist, ops, pats, edges, volts, effects, sample_rate_hz, dt_free_s,
+               dt_rest_s) -> list[Trace]:
+    """One parallel kernel call for events with their edges (and edge voltages, or None)."""
+    n_ev = len(ops)
     if n_ev == 0:
         return []
     sample_dt = 1.0 / sample_rate_hz
     P = np.stack([pack_parameters(pp, op, effects) for pp, op in zip(plist, ops)])
+    resistance = P[:, k.P_R_COIL].copy()
     bh, b_max = bh_tables(plist[0])
-    edges = [pat.edges(pp.power_stage.sense_stage) for pp, pat in zip(plist, pats)]
     max_edges = max(len(t) for t, _ in edges)
     edge_t = np.full((n_ev, max_edges), 1e30)
     edge_s = np.zeros((n_ev, max_edges), dtype=np.int64)
+    edge_u = np.zeros((n_ev, max_edges if volts is not None else 0))
     n_edges = np.zeros(n_ev, dtype=np.int64)
     for e, (t, s) in enumerate(edges):
         edge_t[e, :len(t)], edge_s[e, :len(s)], n_edges[e] = t, s, len(t)
+        if volts is not None:
+            edge_u[e, :len(t)] = volts[e]
     n_samples = np.array([_n_samples(pat, sample_rate_hz) for pat in pats], dtype=np.int64)
     out = np.zeros((n_ev, int(n_samples.max()), k.N_OUT))
     imp = np.zeros((n_ev, k.MAX_IMPACTS, 4))
     n_imp = np.zeros(n_ev, dtype=np.int64)
-    k.simulate_batch_kernel(P, bh, b_max, edge_t, edge_s, n_edges, n_samples, sample_dt,
+    k.simulate_batch_kernel(P, bh, b_max, edge_t, edge_s, edge_u, n_edges, n_samples, sample_dt,
                             dt_free_s, dt_rest_s, out, imp, n_imp)
     return [_to_trace(out[e], imp[e], int(n_imp[e]), int(n_samples[e]), sample_dt, plist[e],
-                      ops[e], pats[e], effects, P[e, k.P_R_COIL]) for e in range(n_ev)]
+                      ops[e], pats[e], effects, resistance[e]) for e in range(n_ev)]

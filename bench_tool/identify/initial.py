@@ -1,0 +1,373 @@
+"""Start values and boxes from the data, not from the default injector.
+
+What the records give directly, in this order (each step uses the ones before):
+
+1. **Coil resistance** R(T): the recorded coil voltage over the settled
+   current at the end of a supply phase, referred to ``t_ref`` with the
+   copper law and the recorded coil temperature (median over events).
+2. **Stroke**: the median lift on the upper-stop plateau (where lift is
+   recorded).
+3. **Flux linkage** psi(t) = integral of (u - R i) dt, and the psi-i points
+   at the closed stop (before the needle moves) and at the open stop (held
+   open at the end of the main pulse): a static least-squares fit of the
+   magnetic circuit (turns, pole area, residual gap, the core's B-H
+   parameters) to them, the way solenoids are characterised by their psi-i
+   curves. Without lift, the closed points are the rise before the first
+   current peak (the back-EMF of the moving needle makes it) and the open
+   points the end of the main pulse; the stroke stays at its prior then.
+4. **Forces at the release instants** (with lift): the magnetic force
+   phi^2 / (2 mu_0 A_gap) when the needle leaves the seat equals preload +
+   gas force (a regression on the gas pressure over the events gives both);
+   when it leaves the pole after switch-off it equals the spring force at
+   full stroke plus those (gives the spring rate).
+
+:func:`initialise` applies them to a :class:`~.model.ModelSpace` (values and
+boxes, see :data:`WIDE_BOXES`) and returns notes saying what came from where.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ecu_emulator.plant.materials import MU_0
+from ecu_emulator.plant.parameters import COPPER_T0_C
+
+from .events import EventSetup
+from .model import J_SAT_MAX_T, ModelSpace
+
+#: Physical boxes [unit] of the injector model's parameters, wide enough for any
+#: solenoid injector (the fit starts from the data's values inside them).
+WIDE_BOXES = {
+    "coil.n_turns": (10.0, 1e4),
+    "magnetic.core.mu_r": (20.0, 1e5),
+    "magnetic.core.j_sat_T": (0.3, J_SAT_MAX_T),
+    "magnetic.a_gap_m2": (1e-6, 2e-3),
+    "magnetic.g_residual_m": (1e-6, 2e-3),
+    "mechanics.mass_kg": (2e-4, 0.2),
+    "mechanics.k_spring_N_per_m": (10.0, 5e5),
+    "mechanics.f_preload_N": (0.01, 200.0),
+    "mechanics.k_damping_Ns_per_m": (1e-3, 100.0),
+    "mechanics.k_gas_N_per_bar": (1e-3, 20.0),
+}
+#: Box of a value measured from the data, as factors on it.
+MEASURED_BOX = {"coil.r20_ohm": (0.8, 1.25), "mechanics.stroke_m": (0.85, 1.18)}
+#: Box of the stroke when no lift is recorded (factors on the prior).
+STROKE_BOX_NO_LIFT = (0.2, 5.0)
+
+
+@dataclass(frozen=True)
+class PsiPoints:
+    """Static psi-i points of the training events: flux linkage [Wb], current [A], lift [m]."""
+
+    psi_Wb: np.ndarray
+    i_A: np.ndarray
+    x_m: np.ndarray
+    at_open: np.ndarray        #: True for points at the open stop
+
+
+# --------------------------------------------------------------------------- 1. resistance
+
+
+def supply_runs(s: EventSetup) -> list[tuple[int, int]]:
+    """Index runs [a, b) of the samples with the supply connected (from the drive pattern)."""
+    t = s.t_s
+    edges, states = s.pattern.edges(s.sense_stage)
+    out = []
+    for k, (t0, st) in enumerate(zip(edges, states)):
+        if st != 1:
+            continue
+        t1 = edges[k + 1] if k + 1 < edges.size else math.inf
+        idx = np.nonzero((t >= t0) & (t < t1))[0]
+        if idx.size:
+            out.append((int(idx[0]), int(idx[-1]) + 1))
+    return out
+
+
+def settled_resistance(s: EventSetup, mask: np.ndarray) -> float | None:
+    """u/i [ohm] over the last 20 % of the longest supply run, if the current has settled."""
+    runs = supply_runs(s)
+    if not runs:
+        return None
+    a, b = max(runs, key=lambda r: r[1] - r[0])
+    if b - a < 20:
+        return None
+    tail = np.arange(a + int(0.8 * (b - a)), b)
+    tail = tail[mask[tail]]
+    if tail.size < 5:
+        return None
+    i, u, t = s.i_A[tail], s.u_coil_V[tail], s.t_s[tail]
+    slope = np.polyfit(t, i, 1)[0] * (s.t_s[b - 1] - s.t_s[a])
+    if not (i.mean() > 0 and abs(slope) < 0.01 * i.mean()):
+        return None
+    return float(u.mean() / i.mean())
+
+
+def r20_from_data(setups: Sequence[EventSetup], masks: Sequence[np.ndarray],
+                  t_ref_C: float) -> float | None:
+    """Coil resistance at ``t_ref_C`` [ohm] (median over events), or None."""
+    r20 = []
+    for s, m in zip(setups, masks):
+        r = settled_resistance(s, m)
+        if r is not None:
+            r20.append(r * (COPPER_T0_C + t_ref_C) / (COPPER_T0_C + s.op.coil_temp_C))
+    return float(np.median(r20)) if r20 else None
+
+
+# --------------------------------------------------------------------------- 2. stroke
+
+
+def stroke_from_lift(setups: Sequence[EventSetup], masks: Sequence[np.ndarray]) -> float | None:
+    """Median lift on the upper-stop plateaus [m] (samples above 97 % of the 99th percentile)."""
+    vals = []
+    for s, m in zip(setups, masks):
+        if not s.has_lift:
+            continue
+        x = s.lift_m[s.lift_mask & m]
+        if x.size < 10:
+            continue
+        top = np.percentile(x, 99)
+        plateau = x[x > 0.97 * top]
+        if top > 0 and plateau.size >= 5:
+            vals.append(float(np.median(plateau)))
+    return float(np.median(vals)) if vals else None
+
+
+# --------------------------------------------------------------------------- 3. flux linkage
+
+
+def flux_linkage(s: EventSetup, r_ohm: float) -> np.ndarray:
+    """psi(t) = integral from 0 of (u - R i) dt [Wb] at the samples (0 before switch-on)."""
+    t, u, i = s.t_s, s.u_coil_V, s.i_A
+    psi = np.zeros(t.size)
+    on = t >= 0
+    tt, e = t[on], u[on] - r_ohm * i[on]
+    if tt.size > 1:
+        psi[on] = np.concatenate([[0.0], np.cumsum(0.5 * (e[1:] + e[:-1]) * np.diff(tt))])
+    return psi
+
+
+def _first_peak(i: np.ndarray, a: int, b: int) -> int:
+    """Index of the first local maximum of the (smoothed) current in [a, b), or b - 1."""
+    seg = np.convolve(i[a:b], np.ones(5) / 5, mode="same")
+    d = np.diff(seg[2:-2])
+    down = np.nonzero(d < 0)[0]
+    return a + 2 + int(down[0]) if down.size else b - 1
+
+
+def psi_points(setups: Sequence[EventSetup], masks: Sequence[np.ndarray], r20_ohm: float,
+               t_ref_C: float, stroke_m: float, sigma_x_m: float,
+               per_event: int = 60) -> PsiPoints | None:
+    """psi-i points at the closed and the open stop (see the module docstring)."""
+    psis, cur, xs, opn = [], [], [], []
+    for s, m in zip(setups, masks):
+        r = r20_ohm * (COPPER_T0_C + s.op.coil_temp_C) / (COPPER_T0_C + t_ref_C)
+        psi = flux_linkage(s, r)
+        runs = supply_runs(s)
+        if not runs:
+            continue
+        a0, b0 = runs[0]
+        a1, b1 = max(runs, key=lambda q: q[1] - q[0])
+        idx = np.arange(s.t_s.size)
+        tol = 3 * sigma_x_m + 0.01 * stroke_m
+        if s.has_lift:
+            x = np.where(s.lift_mask, s.lift_m, np.nan)
+            moved = np.nonzero(np.nan_to_num(x, nan=0.0) > tol)[0]
+            t_move = moved[0] if moved.size else b0
+            closed = (idx >= a0) & (idx < min(t_move, b0)) & (s.i_A > 0.02 * s.i_A.max())
+            near_top = np.abs(np.nan_to_num(x, nan=-1.0) - stroke_m) < tol
+            opened = (idx >= a1 + (b1 - a1) // 2) & (idx < b1) & near_top
+        else:
+            peak = _first_peak(s.i_A, a0, b0)
+            closed = (idx >= a0) & (idx < a0 + int(0.7 * (peak - a0))) \
+                & (s.i_A > 0.02 * s.i_A.max())
+            opened = (idx >= a1 + int(0.6 * (b1 - a1))) & (idx < b1)
+        for sel, is_open in ((closed & m, False), (opened & m, True)):
+            k = np.nonzero(sel)[0]
+            if k.size < 3:
+                continue
+            k = k[np.linspace(0, k.size - 1, min(per_event, k.size)).astype(int)]
+            psis.append(psi[k])
+            cur.append(s.i_A[k])
+            xs.append(np.full(k.size, stroke_m if is_open else 0.0))
+            opn.append(np.full(k.size, is_open))
+    if not psis:
+        return None
+    return PsiPoints(np.concatenate(psis), np.concatenate(cur), np.concatenate(xs),
+                     np.concatenate(opn))
+
+
+#: Parameters of the static psi-i fit.
+PSI_PARAMETERS = ("coil.n_turns", "magnetic.a_gap_m2", "magnetic.g_residual_m",
+                  "magnetic.core.mu_r", "magnetic.core.j_sat_T")
+
+
+def static_current(space: ModelSpace, values: dict, pts: PsiPoints) -> np.ndarray:
+    """Coil current [A] of the static magnetic circuit at the psi-i points (Eqs. 3-7)."""
+    params = space.build_params(values)
+    mg = params.magnetic
+    n = params.coil.n_turns
+    phi = pts.psi_Wb / n
+    stroke = values.get("mechanics.stroke_m", params.mechanics.stroke_m)
+    theta = phi * (mg.g_residual_m + stroke - pts.x_m) / (MU_0 * mg.a_gap_m2)
+    for curve, l_m, a_m2 in ((mg.core, mg.l_core_m, mg.a_core_m2),
+                             (mg.casing, mg.l_casing_m, mg.a_casing_m2),
+                             (mg.plunger, mg.l_plunger_m, mg.a_plunger_m2)):
+        theta = theta + l_m * curve.h_of_b(phi / a_m2)
+    return theta / n
+
+
+def fit_static_magnetics(space: ModelSpace, pts: PsiPoints, sigma_i_A: float,
+                         names: Sequence[str] = PSI_PARAMETERS) -> tuple[dict, float]:
+    """Least squares of the static current at the psi-i points; (values, RMS / sigma_i)."""
+    names = [n for n in names if n in space.specs]
+    lo, hi = space.bounds(names)
+    best = None
+    for start_gap in (1.0, 0.3, 3.0):
+        vals0 = dict(space.values)
+        g = space.specs["magnetic.g_residual_m"]
+        vals0["magnetic.g_residual_m"] = float(np.clip(vals0["magnetic.g_residual_m"] * start_gap,
+                                                       g.lo, g.hi))
+        z0 = np.clip(space.z_of(names, vals0), lo + 1e-6, hi - 1e-6)
+
+        def res(z: np.ndarray) -> np.ndarray:
+            v = space.values_from_z(names, z) | {k: vals0[k] for k in vals0 if k not in names}
+            return (static_current(space, v, pts) - pts.i_A) / sigma_i_A
+
+        try:
+            sol = least_squares(res, z0, bounds=(lo, hi), x_scale=1.0, max_nfev=200)
+        except ValueError:
+            continue
+        if best is None or sol.cost < best.cost:
+            best = sol
+            best_vals = space.values_from_z(names, sol.x)
+    if best is None:
+        return dict(space.values), math.inf
+    return best_vals, float(math.sqrt(2 * best.cost / max(pts.i_A.size, 1)))
+
+
+# --------------------------------------------------------------------------- 4. forces
+
+
+def release_forces(setups: Sequence[EventSetup], masks: Sequence[np.ndarray], values: dict,
+                   space: ModelSpace, stroke_m: float, sigma_x_m: float,
+                   t_ref_C: float) -> tuple[list, list]:
+    """(seat releases, pole releases) as (gas pressure [bar], magnetic force [N]) pairs."""
+    n = values["coil.n_turns"]
+    a_gap = values["magnetic.a_gap_m2"]
+    r20 = values["coil.r20_ohm"]
+    seat, pole = [], []
+    tol = 3 * sigma_x_m + 0.02 * stroke_m
+    for s, m in zip(setups, masks):
+        if not s.has_lift:
+            continue
+        r = r20 * (COPPER_T0_C + s.op.coil_temp_C) / (COPPER_T0_C + t_ref_C)
+        psi = flux_linkage(s, r)
+        x = np.nan_to_num(np.where(s.lift_mask & m, s.lift_m, np.nan), nan=np.nan)
+        up = np.nonzero(x > tol)[0]
+        if up.size:
+            k = max(int(up[0]) - 1, 0)
+            seat.append((s.op.p_gas_bar, (psi[k] / n) ** 2 / (2 * MU_0 * a_gap)))
+        after = np.nonzero((s.t_s >= s.t_off_s) & (x < stroke_m - tol))[0]
+        if s.switch_off and after.size and s.pattern.brake_close is None:
+            k = max(int(after[0]) - 1, 0)
+            if x[k] > stroke_m - tol:
+                pole.append((s.op.p_gas_bar, (psi[k] / n) ** 2 / (2 * MU_0 * a_gap)))
+    return seat, pole
+
+
+def mechanics_from_releases(seat: list, pole: list, stroke_m: float,
+                            k_gas_prior: float) -> dict[str, float]:
+    """Preload, gas-force factor and spring rate from the release forces (see the docstring)."""
+    out: dict[str, float] = {}
+    if len(seat) >= 3:
+        p, f = np.array(seat).T
+        k_gas = k_gas_prior
+        if np.ptp(p) > 1.0:
+            k_gas, pre = np.polyfit(p, f, 1)
+            if not k_gas > 0:
+                k_gas = k_gas_prior
+        pre = float(np.median(f - k_gas * p))
+        if pre > 0:
+            out["mechanics.f_preload_N"] = pre
+            out["mechanics.k_gas_N_per_bar"] = float(k_gas)
+        if len(pole) >= 2 and pre > 0:
+            pp, fp = np.array(pole).T
+            k = float(np.median(fp - pre - k_gas * pp)) / stroke_m
+            if k > 0:
+                out["mechanics.k_spring_N_per_m"] = k
+    return out
+
+
+# --------------------------------------------------------------------------- apply
+
+
+def _box(space: ModelSpace, name: str, value: float, lo: float, hi: float, source: str) -> None:
+    spec = space.specs[name]
+    lo, hi = min(lo, value), max(hi, value)
+    space.specs[name] = dataclasses.replace(spec, prior=value if spec.log else spec.prior,
+                                            lo=lo, hi=hi, source=source)
+    space.values[name] = float(value)
+
+
+def widen_boxes(space: ModelSpace) -> None:
+    """Replace the boxes around the default injector by :data:`WIDE_BOXES` (log parameters)."""
+    for name, (lo, hi) in WIDE_BOXES.items():
+        spec = space.specs.get(name)
+        if spec is None or not spec.log or spec.prior <= 0:
+            continue
+        space.specs[name] = dataclasses.replace(spec, lo=min(lo, spec.prior),
+                                                hi=max(hi, spec.prior))
+
+
+def initialise(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequence[np.ndarray],
+               sigma_i_A: float, sigma_x_m: float) -> list[str]:
+    """Start values and boxes from the training data (see the module docstring); notes."""
+    notes: list[str] = []
+    t_ref = space.base.coil.t_ref_C
+    widen_boxes(space)
+    free = set(space.free)
+    r20 = r20_from_data(setups, masks, t_ref)
+    if r20 is not None and "coil.r20_ohm" in free:
+        f_lo, f_hi = MEASURED_BOX["coil.r20_ohm"]
+        _box(space, "coil.r20_ohm", r20, r20 * f_lo, r20 * f_hi, "data: settled u/i")
+        notes.append(f"coil resistance from the settled u/i: {r20:.4g} ohm at {t_ref:g} degC")
+    stroke = stroke_from_lift(setups, masks)
+    spec = space.specs["mechanics.stroke_m"]
+    if stroke is not None and "mechanics.stroke_m" in free:
+        f_lo, f_hi = MEASURED_BOX["mechanics.stroke_m"]
+        _box(space, "mechanics.stroke_m", stroke, stroke * f_lo, min(stroke * f_hi, 0.0199),
+             "data: lift plateau")
+        notes.append(f"stroke from the lift plateau: {stroke * 1e3:.4g} mm")
+    elif "mechanics.stroke_m" in free:
+        f_lo, f_hi = STROKE_BOX_NO_LIFT
+        space.specs["mechanics.stroke_m"] = dataclasses.replace(
+            spec, lo=spec.prior * f_lo, hi=min(spec.prior * f_hi, 0.0199))
+    stroke = space.values["mechanics.stroke_m"]
+    pts = psi_points(setups, masks, space.values["coil.r20_ohm"], t_ref, stroke, sigma_x_m)
+    if pts is not None:
+        names = [n for n in PSI_PARAMETERS if n in free]
+        before = static_current(space, space.values, pts)
+        rms0 = float(np.sqrt(np.mean((before - pts.i_A) ** 2)) / sigma_i_A)
+        vals, rms1 = fit_static_magnetics(space, pts, sigma_i_A, names)
+        if rms1 < rms0:
+            for n in names:
+                space.values[n] = vals[n]
+            notes.append(f"magnetic circuit from {pts.i_A.size} psi-i points at the two stops "
+                         f"(static current error {rms0:.3g} -> {rms1:.3g} noise levels): "
+                         + ", ".join(f"{n.split('.')[-1]} {vals[n]:.4g}" for n in names))
+    seat, pole = release_forces(setups, masks, space.values, space, stroke, sigma_x_m, t_ref)
+    mech = mechanics_from_releases(seat, pole, stroke, space.values["mechanics.k_gas_N_per_bar"])
+    for name, v in mech.items():
+        spec = space.specs[name]
+        if name in free and spec.lo <= v <= spec.hi:
+            space.values[name] = v
+    if mech:
+        notes.append("mechanics from the forces at the release instants: "
+                     + ", ".join(f"{n.split('.')[-1]} {v:.4g}" for n, v in mech.items()))
+    return notes
