@@ -128,9 +128,8 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
                  label="fit: paper's model, all parameters")
     if best is not None and best.sse < result.sse and set(best.names) == set(names):
         result = best
-    hit: dict[str, str] = {}
+    hit = on_bounds(space, result)
     for _ in range(MAX_WIDENINGS):
-        hit = on_bounds(space, result)
         grown = [n for n, side in hit.items() if widen(space, n, side, PHYSICAL_LIMITS)]
         if not grown:
             break
@@ -138,9 +137,10 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
             f"{n} ({hit[n]})" for n in grown))
         again = fit(train, names, start=result.values, max_iter=max_iter, progress=progress,
                     label="fit: paper's model, wider box")
-        if again.sse <= result.sse:
-            result = again
-    hit = on_bounds(space, result)
+        if again.sse > result.sse:
+            break                  # the wider box found nothing better: still on the old bound
+        result = again
+        hit = on_bounds(space, result)
     for name in hit:
         result.ci95.pop(name, None)
         result.se_rel.pop(name, None)

@@ -29,15 +29,14 @@ from ecu_emulator.plant import EFFECTS
 
 from .assess import Assessment, _clean, assess
 from .candidates import (CandidateOptions, CandidateResult, accept, compare, rejudge,
-                         scan_strength,
-                         test_candidate)
+                         scan_strength, test_candidate)
 from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, score_tests
 from .events import EventSetup, setup_event
 from .basefit import fit_base
 from .initial import initialise
 from .fit import FitResult, Objective, Progress, Weights, fit, identifiable, jacobian
 from .measurement import Measurement, read_measurement
-from .metrics import lift_plateau, noise_sigma
+from .metrics import noise_sigma
 from .model import ModelSpace, make_space
 
 #: Held-out residual RMS within this factor of the noise: nothing left to explain.
@@ -63,6 +62,11 @@ class IdentifyOptions:
     progress: bool = True
     max_se: float = MAX_SE
     holdout_every: int = 3
+    #: ``recorded``: the model's coil sees the recorded coil voltage; ``pattern``: the
+    #: modelled power stage is driven with the pattern read from the record
+    drive: str = "recorded"
+    #: start values and boxes from the data (:mod:`.initial`); False: the preset's
+    from_data: bool = True
 
 
 @dataclass
@@ -218,59 +222,18 @@ def estimate_weights(setups: Sequence[EventSetup]) -> Weights:
     return Weights(sigma_i, sigma_x)
 
 
-def initialise_from_data(space: ModelSpace, setups: Sequence[EventSetup],
-                         masks: Sequence[np.ndarray] | None = None) -> list[str]:
-    """Start values the (training) data give directly: stroke from the lift plateau, coil
-    resistance from a settled current. Only samples in ``masks`` are used. Returns notes."""
-    notes = []
-    masks = list(masks) if masks is not None else [np.ones(s.t_s.size, bool) for s in setups]
-    plateaus = [lift_plateau(s.lift_m[s.lift_mask & m]) for s, m in zip(setups, masks)
-                if s.has_lift and (s.lift_mask & m).any()]
-    plateaus = [p for p in plateaus if math.isfinite(p) and p > 0]
-    spec = space.specs["mechanics.stroke_m"]
-    if plateaus and "mechanics.stroke_m" in space.free:
-        stroke = float(np.median(plateaus))
-        if spec.lo <= stroke <= spec.hi:
-            space.values["mechanics.stroke_m"] = stroke
-            notes.append(f"start value of the stroke from the lift plateau: {stroke * 1e3:.4g} mm")
-    r20s = []
-    t_ref = space.base.coil.t_ref_C
-    for s, m in zip(setups, masks):
-        on = (s.t_s < s.t_off_s) & m
-        if s.pattern.brake_open is not None:
-            on &= s.t_s > s.pattern.brake_open.t_p_s + s.pattern.brake_open.t_b_s
-        t, i = s.t_s[on], s.i_A[on]
-        if t.size < 20:
-            continue
-        tail = t >= t[0] + 0.8 * (t[-1] - t[0])
-        if np.count_nonzero(tail) < 5:
-            continue
-        i_tail = i[tail]
-        slope = np.polyfit(t[tail], i_tail, 1)[0] * (t[-1] - t[0])
-        if abs(slope) < 0.01 * abs(i_tail.mean()) and i_tail.mean() > 0:
-            r = s.op.u_supply_V / float(i_tail.mean())
-            r20s.append(r * (234.5 + t_ref) / (234.5 + s.op.coil_temp_C))
-    spec = space.specs["coil.r20_ohm"]
-    if r20s and "coil.r20_ohm" in space.free:
-        r20 = float(np.median(r20s))
-        if spec.lo <= r20 <= spec.hi:
-            space.values["coil.r20_ohm"] = r20
-            notes.append(f"start value of the coil resistance from the settled current: "
-                         f"{r20:.4g} ohm at {t_ref:g} degC")
-    return notes
-
-
-def _state(space: ModelSpace, f: FitResult, val: Objective, val_setups, val_masks,
-           weights: Weights, train: Objective | None = None) -> ModelState:
+def _state(space: ModelSpace, f: FitResult, data: "LoopData", train: Objective | None = None) -> ModelState:
+    """A fitted model judged on the held-out data (and, with ``train``, on the training data)."""
     space = space.copy()
     space.values = dict(f.values)
+    val = data.objective(space, held_out=True)
     vr = val.at(f.values)
-    a = assess(val_setups, vr.predictions, val_masks)
-    d = diagnose(val_setups, vr, weights, val_masks)
+    a = assess(data.val_setups, vr.predictions, data.val_masks)
+    d = diagnose(data.val_setups, vr, data.weights, data.val_masks)
     state = ModelState(space, f, vr, a, d)
     if train is not None and f.residual is not None:
         state.train_assessment = assess(train.setups, f.residual.predictions, train.masks)
-        state.train_diagnosis = diagnose(train.setups, f.residual, weights, train.masks)
+        state.train_diagnosis = diagnose(train.setups, f.residual, data.weights, train.masks)
     return state
 
 
@@ -278,18 +241,38 @@ def _at_noise(d: Diagnosis) -> bool:
     return d.current_ratio <= NOISE_RATIO and (d.lift_ratio is None or d.lift_ratio <= NOISE_RATIO)
 
 
-def identify(files: Sequence[str | Path], validate: Sequence[str | Path] = (),
-             options: IdentifyOptions = IdentifyOptions(), console=None) -> IdentifyResult:
-    """Run the loop on measurement files (see the module docstring)."""
-    t_start = time.perf_counter()
-    opts = options
-    space = make_space(opts.preset, opts.prior, opts.free)
-    t_ref = space.base.coil.t_ref_C
-    setups, notes = load_setups(files, t_ref)
+# --------------------------------------------------------------------------- stage 0: data
+
+
+@dataclass
+class LoopData:
+    """The events of one run, split into training and held-out data, with their noise levels."""
+
+    files: list[str]
+    validation: dict
+    train_setups: list[EventSetup]
+    val_setups: list[EventSetup]
+    train_masks: list[np.ndarray]
+    val_masks: list[np.ndarray]
+    weights: Weights
+    use_lift: bool
+    notes: list[str]
+
+    def objective(self, space: ModelSpace, held_out: bool = False) -> Objective:
+        """The training (or held-out) objective of a model space."""
+        if held_out:
+            return Objective(space, self.val_setups, self.weights, self.use_lift, self.val_masks)
+        return Objective(space, self.train_setups, self.weights, self.use_lift, self.train_masks)
+
+
+def prepare(files: Sequence[str | Path], validate: Sequence[str | Path], opts: IdentifyOptions,
+            t_ref_C: float) -> LoopData:
+    """Read the files and split them into training and held-out data (module docstring)."""
+    setups, notes = load_setups(files, t_ref_C)
     if not setups:
         raise IdentifyError("no events in the input files")
     if validate:
-        val_setups, vnotes = load_setups(validate, t_ref)
+        val_setups, vnotes = load_setups(validate, t_ref_C)
         notes += [n for n in vnotes if n not in notes]
         train_setups = setups
         train_masks = [np.ones(s.t_s.size, bool) for s in train_setups]
@@ -317,205 +300,115 @@ def identify(files: Sequence[str | Path], validate: Sequence[str | Path] = (),
     use_lift = opts.use_lift and any(s.has_lift for s in train_setups)
     if not use_lift:
         notes.append("no lift recorded: fitted on the coil current only")
-    weights = estimate_weights(train_setups)
-    notes += initialise(space, train_setups, train_masks, weights.sigma_i_A, weights.sigma_x_m)
-    train = Objective(space, train_setups, weights, use_lift, train_masks)
-    val = Objective(space, val_setups, weights, use_lift, val_masks)
-
-    not_identified: dict[str, str] = {}
-    with Progress(opts.progress, console) as progress:
-        # --- which parameters these data can fix
-        free = list(space.free)
-        J0, _ = jacobian(train, free, space.values)
-        keep, dropped = identifiable(J0, free, opts.max_se)
-        for name, se in dropped.items():
-            why = ("no influence on the recorded signals" if not math.isfinite(se) else
-                   f"standard error {100 * se:.0f} % of its value even without model error")
-            not_identified[name] = f"held at the prior {space.values[name]:.4g} " \
-                                   f"{space.specs[name].unit} ({why})"
-        # --- baseline: the paper's model
-        prior_values = {n: space.values[n] for n in keep}
-        base = fit_base(train, keep, max_iter=opts.max_iter, progress=progress)
-        space = base.space
-        val.space = space
-        base_fit = base.fit
-        notes += base.notes
-        before = _state(space, base_fit, val, val_setups, val_masks, weights, train)
-        current = before
-        candidates: list[CandidateResult] = []
-        added: list[str] = []
-        stop_reason = ""
-        pool = [c for c in opts.candidates if c in EFFECTS]
-        round_no, retries = 1, 0
-        while True:
-            if round_no > opts.max_effects:
-                stop_reason = f"reached the limit of {opts.max_effects} added effects"
-                break
-            remaining = [c for c in pool if c not in added]
-            if not remaining:
-                stop_reason = "every candidate is in the model"
-                break
-            if _at_noise(current.diagnosis):
-                stop_reason = ("held-out residual is at the noise level: nothing left to explain"
-                               if not added else "held-out residual is at the noise level")
-                if not added and not any(c.round == round_no for c in candidates):
-                    # still report what each candidate would do (never added)
-                    candidates += _test_all(remaining, round_no, current, train, val, opts,
-                                            progress, report_only=True)
-                break
-            tested = _test_all(remaining, round_no, current, train, val, opts, progress,
-                               prior_start=prior_values)
-            candidates += tested
-            good = [c for c in tested if c.accepted]
-            if not good:
-                stop_reason = "no candidate improves the held-out error significantly"
-                break
-            best = max(good, key=lambda c: c.val_gain)
-            # control: the current model (without the candidate) refitted from the
-            # candidate's solution. The extra parameter may only have led the fit
-            # out of a local minimum; then the current model does as well there.
-            eff_key = f"effect.{best.name}"
-            train.space = val.space = current.space
-            ctrl_start = {k: v for k, v in best.fit.values.items() if k != eff_key}
-            ctrl = fit(train, current.fit.names, start=ctrl_start, max_iter=opts.max_iter,
-                       progress=progress, label=f"  control: current model from {best.name}'s "
-                                                "solution")
-            if ctrl.sse < current.fit.sse:
-                ctrl_state = _state(current.space, ctrl, val, val_setups, val_masks, weights,
-                                    train)
-                if not added:
-                    before = ctrl_state          # the paper's model, at its best fit found
-                current = ctrl_state
-                ok, why = rejudge(best, ctrl, ctrl_state.val_residual, opts.candidate)
-                train.space = val.space = current.space
-                if not ok:
-                    best.accepted = False
-                    best.reason = (f"the model without it, refitted from its solution, does as "
-                                   f"well ({why}): a better fit, not the effect")
-                    retries += 1
-                    if retries > 2:
-                        stop_reason = "candidates only led the fit to better minima"
-                        break
-                    continue                     # test the candidates again on the better fit
-            added.append(best.name)
-            # full refit of every baseline parameter and every added effect from
-            # several starts: the candidate's solution (where the baseline parameters
-            # had absorbed the effect) and the prior with the candidate's strengths
-            # scaled by REFIT_STRENGTHS (the bounce dynamics have local minima in the
-            # damping that a start with too little of the effect falls into)
-            sp = current.space.copy()
-            for name in added:
-                if f"effect.{name}" not in sp.specs:
-                    sp.add_effect(name, best.fit.values.get(f"effect.{name}", 0.0), free=False)
-            sp.values = dict(current.fit.values) | dict(best.fit.values)
-            names = list(keep) + [f"effect.{n}" for n in added]
-            train.space = val.space = sp
-            starts = [("candidate's solution", sp.values)]
-            for factor in REFIT_STRENGTHS:
-                spec = sp.specs[eff_key]
-                st = dict(space.values) | {f"effect.{n}": sp.values[f"effect.{n}"] for n in added}
-                st[eff_key] = float(np.clip(factor * sp.values[eff_key], spec.lo, spec.hi))
-                starts.append((f"prior, {best.name} x{factor:g}", st))
-            best_state = _state(sp, best.fit, val, val_setups, val_masks, weights, train)
-            best_sse = best.fit.sse
-            for what, start in starts:
-                refit = fit(train, names, start=start, max_iter=opts.max_iter, progress=progress,
-                            label=f"refit with {', '.join(added)} from the {what}")
-                if refit.sse < best_sse:
-                    best_sse = refit.sse
-                    best_state = _state(sp, refit, val, val_setups, val_masks, weights, train)
-            # backward check: without the new effect, refitted from the final solution,
-            # is the model as good on held-out data? (a multi-start may have found a
-            # basin where the effect is no longer needed)
-            without = current.space
-            train.space = val.space = without
-            back = fit(train, current.fit.names, start={k: v for k, v in best_state.fit.values.items()
-                                                        if k != eff_key},
-                       max_iter=opts.max_iter, progress=progress,
-                       label=f"  control: refit without {best.name}")
-            back_state = _state(without, back, val, val_setups, val_masks, weights, train)
-            ok, why = compare(best_state, back_state, 1, opts.candidate)
-            if not ok:
-                added.pop()
-                best.accepted = False
-                best.reason = (f"dropped after the refit: without it the model does as well "
-                               f"({why})")
-                if back.sse < current.fit.sse:
-                    if not added:
-                        before = back_state
-                    current = back_state
-                retries += 1
-                if retries > 2:
-                    stop_reason = "candidates only led the fit to better minima"
-                    break
-                continue
-            current = best_state
-            train.space = val.space = current.space
-            round_no += 1
-            retries = 0
-            # a candidate must beat the current model fitted further with the same
-            # budget, not a fit that was merely stopped early
-            cont = fit(train, current.fit.names, start=current.fit.values,
-                       max_iter=opts.candidate.max_iter, progress=progress,
-                       label="  control: current model, refitted")
-            if cont.sse < current.fit.sse:
-                current = _state(current.space, cont, val, val_setups, val_masks, weights, train)
-    after = current
-    # --- identifiability at the end
-    poorly: dict[str, str] = {}
-    for name, se in after.fit.se_rel.items():
-        spec = after.space.specs[name]
-        if spec.log and se > math.log(1.5) / 1.96:
-            poorly[name] = f"95 % interval wider than x/÷1.5 (se {100 * se:.0f} %)"
-        elif not spec.log and 1.96 * se * spec.scale > abs(after.fit.values[name]):
-            poorly[name] = "95 % interval includes 0"
-    d = after.diagnosis
-    unexplained = bool(d.structured)
-    if unexplained:
-        reason = (f"held-out residual {d.current_ratio:.2g}x (current)"
-                  + (f", {d.lift_ratio:.2g}x (lift)" if d.lift_ratio is not None else "")
-                  + " its noise level and not white; no candidate of the library explains it"
-                  + (f" beyond {', '.join(added)}" if added else ""))
-    else:
-        reason = ""
-    if not use_lift:
-        for name in ("mechanics.k_res_upper", "mechanics.k_res_lower", "mechanics.stroke_m",
-                     "mechanics.mass_kg", "mechanics.k_damping_Ns_per_m"):
-            if name in after.fit.names and name not in poorly and name not in not_identified:
-                se = after.fit.se_rel.get(name, 0.0)
-                if se > 0.1:
-                    poorly[name] = f"current only: standard error {100 * se:.0f} %"
-    where = None
-    if before.diagnosis.dominant_phase:
-        where = compare_in_phase(val_setups, before.val_residual.predictions,
-                                 after.val_residual.predictions, before.diagnosis.dominant_phase,
-                                 weights, val_masks)
-    return IdentifyResult(
-        files=[str(f) for f in files], validation=validation, weights=weights,
-        setups_train=train_setups, setups_val=val_setups, masks_train=train_masks,
-        masks_val=val_masks, before=before, after=after, added_effects=added,
-        candidates=candidates, not_identified=not_identified, poorly_identified=poorly,
-        unexplained=unexplained, unexplained_reason=reason, notes=notes,
-        wall_s=time.perf_counter() - t_start, stop_reason=stop_reason, where_it_showed=where)
+    return LoopData([str(f) for f in files], validation, train_setups, val_setups, train_masks,
+                    val_masks, estimate_weights(train_setups), use_lift, notes)
 
 
-def _test_all(names: Sequence[str], round_no: int, current: ModelState, train: Objective,
-              val: Objective, opts: IdentifyOptions, progress: Progress | None,
-              report_only: bool = False,
-              prior_start: Mapping[str, float] | None = None) -> list[CandidateResult]:
+# --------------------------------------------------------------------------- stage 1: initialise
+
+
+def initialise_space(data: LoopData, opts: IdentifyOptions) -> tuple[ModelSpace, list[str]]:
+    """The preset's model space with start values and boxes from the training data."""
+    space = make_space(opts.preset, opts.prior, opts.free)
+    space.drive = opts.drive
+    notes = []
+    if opts.drive == "recorded":
+        notes.append("the model's coil is driven with the recorded coil voltage (the power "
+                     "stage plays no part)")
+    if opts.from_data:
+        notes += initialise(space, data.train_setups, data.train_masks, data.weights.sigma_i_A,
+                            data.weights.sigma_x_m)
+    return space, notes
+
+
+# --------------------------------------------------------------------------- stage 2: base fit
+
+
+@dataclass
+class BaseStage:
+    """The paper's model fitted: its state, the parameters it fits, what it could not fix."""
+
+    state: ModelState
+    keep: list[str]
+    not_identified: dict[str, str]
+    on_bound: dict[str, str]
+    prior_values: dict[str, float]
+    notes: list[str]
+    #: every value at the start of the base fit (the data's start values)
+    start_values: dict[str, float] = field(default_factory=dict)
+
+
+def screen_parameters(space: ModelSpace, data: LoopData, max_se: float) -> tuple[list[str], dict[str, str]]:
+    """The free parameters these data can fix (noise-only standard errors at the start values)."""
+    free = list(space.free)
+    J0, _ = jacobian(data.objective(space), free, space.values)
+    keep, dropped = identifiable(J0, free, max_se)
+    held = {}
+    for name, se in dropped.items():
+        why = ("no influence on the recorded signals" if not math.isfinite(se) else
+               f"standard error {100 * se:.0f} % of its value even without model error")
+        held[name] = f"held at the start value {space.values[name]:.4g} " \
+                     f"{space.specs[name].unit} ({why})"
+    return keep, held
+
+
+def fit_paper_model(space: ModelSpace, data: LoopData, opts: IdentifyOptions,
+                    progress: Progress) -> BaseStage:
+    """Screen the parameters, then the staged base fit (:func:`.basefit.fit_base`)."""
+    keep, held = screen_parameters(space, data, opts.max_se)
+    prior_values = {n: space.values[n] for n in keep}
+    train = data.objective(space)
+    base = fit_base(train, keep, max_iter=opts.max_iter, progress=progress)
+    state = _state(base.space, base.fit, data, train)
+    notes = list(base.notes)
+    for name, side in base.on_bound.items():
+        notes.append(f"{name} ends on its {side} bound "
+                     f"({state.space.specs[name].lo if side == 'lower' else state.space.specs[name].hi:.4g}"
+                     f" {state.space.specs[name].unit}) even in the widened box: no interval")
+    return BaseStage(state, keep, held, base.on_bound, prior_values, notes, dict(space.values))
+
+
+# --------------------------------------------------------------------------- stage 3-5: effects
+
+
+@dataclass
+class Search:
+    """State of the effect search: the current model and what was tried."""
+
+    before: ModelState
+    current: ModelState
+    candidates: list[CandidateResult] = field(default_factory=list)
+    added: list[str] = field(default_factory=list)
+    stop_reason: str = ""
+    round_no: int = 1
+    retries: int = 0
+
+
+def stop_reason_before_round(search: Search, pool: Sequence[str], opts: IdentifyOptions) -> str:
+    """Why no further round is run ('' to go on)."""
+    if search.round_no > opts.max_effects:
+        return f"reached the limit of {opts.max_effects} added effects"
+    if not [c for c in pool if c not in search.added]:
+        return "every candidate is in the model"
+    if _at_noise(search.current.diagnosis):
+        return ("held-out residual is at the noise level: nothing left to explain"
+                if not search.added else "held-out residual is at the noise level")
+    return ""
+
+
+def test_candidates(names: Sequence[str], round_no: int, current: ModelState, data: LoopData,
+                    opts: IdentifyOptions, progress: Progress | None, report_only: bool = False,
+                    prior_start: Mapping[str, float] | None = None) -> list[CandidateResult]:
     """Test every candidate on top of ``current``; mark the accepted ones."""
     out = []
-    base_space = current.space
     cols, starts, spaces = {}, {}, {}
     for name in names:
-        sp = base_space.copy()
+        sp = current.space.copy()
         sp.add_effect(name, 0.0, free=False)
         sp.values = dict(current.fit.values) | {f"effect.{name}": 0.0}
-        train.space = sp
-        start, _, col, _ = scan_strength(train, sp.values, name)
+        start, _, col, _ = scan_strength(data.objective(sp), sp.values, name)
         cols[name], starts[name], spaces[name] = col, start, sp
-    r = current.fit.fun
-    scores = score_tests(current.fit.jac, r, cols)
+    scores = score_tests(current.fit.jac, current.fit.fun, cols)
     current.diagnosis.scores = dict(scores)
     for name in sorted(names, key=lambda n: -scores[n]):
         sp = spaces[name]
@@ -528,16 +421,237 @@ def _test_all(names: Sequence[str], round_no: int, current: ModelState, train: O
                 accepted=False, reason="no influence on these data (the effect cannot act in "
                                        "what was recorded)"))
             continue
-        train.space = sp
-        val.space = sp
-        c = test_candidate(name, round_no, train, val, current.fit, current.val_residual,
-                           scores[name], cols[name], starts[name], opts.candidate, progress,
-                           prior_start=prior_start)
+        c = test_candidate(name, round_no, data.objective(sp), data.objective(sp, held_out=True),
+                           current.fit, current.val_residual, scores[name], cols[name],
+                           starts[name], opts.candidate, progress, prior_start=prior_start)
         if report_only:
             c.accepted, c.reason = False, "not tried for adding: residual already at the noise level"
         else:
             c.accepted, c.reason = accept(c, opts.candidate)
         out.append(c)
-    train.space = base_space
-    val.space = base_space
     return out
+
+
+def control_fit(best: CandidateResult, search: Search, data: LoopData, opts: IdentifyOptions,
+                progress: Progress) -> bool:
+    """The current model (without the candidate) refitted from the candidate's solution.
+
+    The extra parameter may only have led the fit out of a local minimum; then
+    the current model does as well there. Updates ``search`` with the better
+    fit; returns False when the candidate no longer pays against it.
+    """
+    eff_key = f"effect.{best.name}"
+    current = search.current
+    train = data.objective(current.space)
+    start = {k: v for k, v in best.fit.values.items() if k != eff_key}
+    ctrl = fit(train, current.fit.names, start=start, max_iter=opts.max_iter, progress=progress,
+               label=f"  control: current model from {best.name}'s solution")
+    if not ctrl.sse < current.fit.sse:
+        return True
+    state = _state(current.space, ctrl, data, train)
+    if not search.added:
+        search.before = state          # the paper's model, at its best fit found
+    search.current = state
+    ok, why = rejudge(best, ctrl, state.val_residual, opts.candidate)
+    if not ok:
+        best.accepted = False
+        best.reason = (f"the model without it, refitted from its solution, does as well "
+                       f"({why}): a better fit, not the effect")
+    return ok
+
+
+def refit_with(best: CandidateResult, search: Search, base: BaseStage, data: LoopData,
+               opts: IdentifyOptions, progress: Progress) -> ModelState:
+    """Every baseline parameter and every added effect (``best`` included) refitted from several
+    starts: the candidate's solution and the current values with the candidate's strength
+    scaled by :data:`REFIT_STRENGTHS` (the bounce dynamics have local minima in the damping
+    that a start with too little of the effect falls into)."""
+    added = search.added + [best.name]
+    eff_key = f"effect.{best.name}"
+    sp = search.current.space.copy()
+    for name in added:
+        if f"effect.{name}" not in sp.specs:
+            sp.add_effect(name, best.fit.values.get(f"effect.{name}", 0.0), free=False)
+    sp.values = dict(search.current.fit.values) | dict(best.fit.values)
+    names = list(base.keep) + [f"effect.{n}" for n in added]
+    train = data.objective(sp)
+    starts = [("candidate's solution", sp.values)]
+    spec = sp.specs[eff_key]
+    for factor in REFIT_STRENGTHS:
+        st = dict(base.start_values) | {f"effect.{n}": sp.values[f"effect.{n}"] for n in added}
+        st[eff_key] = float(np.clip(factor * sp.values[eff_key], spec.lo, spec.hi))
+        starts.append((f"start values, {best.name} x{factor:g}", st))
+    best_state = _state(sp, best.fit, data, train)
+    best_sse = best.fit.sse
+    for what, start in starts:
+        refit = fit(train, names, start=start, max_iter=opts.max_iter, progress=progress,
+                    label=f"refit with {', '.join(added)} from the {what}")
+        if refit.sse < best_sse:
+            best_sse = refit.sse
+            best_state = _state(sp, refit, data, train)
+    return best_state
+
+
+def backward_check(best: CandidateResult, with_it: ModelState, search: Search, data: LoopData,
+                   opts: IdentifyOptions, progress: Progress) -> tuple[bool, ModelState, str]:
+    """The model without the new effect refitted from the final solution: is it as good on
+    held-out data? (A multi-start may have found a basin where the effect is not needed.)
+    Returns (the effect stays, the state without it, why)."""
+    eff_key = f"effect.{best.name}"
+    without = search.current.space
+    train = data.objective(without)
+    back = fit(train, search.current.fit.names,
+               start={k: v for k, v in with_it.fit.values.items() if k != eff_key},
+               max_iter=opts.max_iter, progress=progress,
+               label=f"  control: refit without {best.name}")
+    back_state = _state(without, back, data, train)
+    ok, why = compare(with_it, back_state, 1, opts.candidate)
+    return ok, back_state, why
+
+
+def continue_fit(search: Search, data: LoopData, opts: IdentifyOptions, progress: Progress) -> None:
+    """A candidate must beat the current model fitted further with the same budget, not a fit
+    that was merely stopped early."""
+    current = search.current
+    train = data.objective(current.space)
+    cont = fit(train, current.fit.names, start=current.fit.values,
+               max_iter=opts.candidate.max_iter, progress=progress,
+               label="  control: current model, refitted")
+    if cont.sse < current.fit.sse:
+        search.current = _state(current.space, cont, data, train)
+
+
+def run_round(search: Search, pool: Sequence[str], base: BaseStage, data: LoopData,
+              opts: IdentifyOptions, progress: Progress) -> str:
+    """One round: test, control, refit, backward check. Returns a stop reason or ''."""
+    remaining = [c for c in pool if c not in search.added]
+    tested = test_candidates(remaining, search.round_no, search.current, data, opts, progress,
+                             prior_start=base.prior_values)
+    search.candidates += tested
+    good = [c for c in tested if c.accepted]
+    if not good:
+        return "no candidate improves the held-out error significantly"
+    best = max(good, key=lambda c: c.val_gain)
+    if not control_fit(best, search, data, opts, progress):
+        return _retry(search)
+    with_it = refit_with(best, search, base, data, opts, progress)
+    ok, back_state, why = backward_check(best, with_it, search, data, opts, progress)
+    if not ok:
+        best.accepted = False
+        best.reason = f"dropped after the refit: without it the model does as well ({why})"
+        if back_state.fit.sse < search.current.fit.sse:
+            if not search.added:
+                search.before = back_state
+            search.current = back_state
+        return _retry(search)
+    search.added.append(best.name)
+    search.current = with_it
+    search.round_no += 1
+    search.retries = 0
+    continue_fit(search, data, opts, progress)
+    return ""
+
+
+def _retry(search: Search) -> str:
+    search.retries += 1
+    return "candidates only led the fit to better minima" if search.retries > 2 else ""
+
+
+def search_effects(base: BaseStage, data: LoopData, opts: IdentifyOptions,
+                   progress: Progress) -> Search:
+    """Add library effects while they pay on held-out data (the module docstring's rules)."""
+    search = Search(before=base.state, current=base.state)
+    pool = [c for c in opts.candidates if c in EFFECTS]
+    while True:
+        reason = stop_reason_before_round(search, pool, opts)
+        if reason:
+            if (_at_noise(search.current.diagnosis) and not search.added
+                    and not any(c.round == search.round_no for c in search.candidates)):
+                # still report what each candidate would do (never added)
+                search.candidates += test_candidates(
+                    [c for c in pool if c not in search.added], search.round_no,
+                    search.current, data, opts, progress, report_only=True)
+            search.stop_reason = reason
+            return search
+        reason = run_round(search, pool, base, data, opts, progress)
+        if reason:
+            search.stop_reason = reason
+            return search
+
+
+# --------------------------------------------------------------------------- stage 6: report
+
+
+#: Mechanical parameters that current-only data fix poorly.
+CURRENT_ONLY_WEAK = ("mechanics.k_res_upper", "mechanics.k_res_lower", "mechanics.stroke_m",
+                     "mechanics.mass_kg", "mechanics.k_damping_Ns_per_m")
+
+
+def poorly_identified(after: ModelState, use_lift: bool, skip: Mapping[str, str]) -> dict[str, str]:
+    """Fitted parameters whose 95 % interval is wide (log: beyond x/÷1.5; linear: includes 0)."""
+    poorly: dict[str, str] = {}
+    for name, se in after.fit.se_rel.items():
+        spec = after.space.specs[name]
+        if spec.log and se > math.log(1.5) / 1.96:
+            poorly[name] = f"95 % interval wider than x/÷1.5 (se {100 * se:.0f} %)"
+        elif not spec.log and 1.96 * se * spec.scale > abs(after.fit.values[name]):
+            poorly[name] = "95 % interval includes 0"
+    if not use_lift:
+        for name in CURRENT_ONLY_WEAK:
+            if name in after.fit.names and name not in poorly and name not in skip:
+                se = after.fit.se_rel.get(name, 0.0)
+                if se > 0.1:
+                    poorly[name] = f"current only: standard error {100 * se:.0f} %"
+    return poorly
+
+
+def unexplained_reason(d: Diagnosis, added: Sequence[str]) -> str:
+    """'' when the held-out residual is white, else why the model leaves it unexplained."""
+    if not d.structured:
+        return ""
+    return (f"held-out residual {d.current_ratio:.2g}x (current)"
+            + (f", {d.lift_ratio:.2g}x (lift)" if d.lift_ratio is not None else "")
+            + " its noise level and not white; no candidate of the library explains it"
+            + (f" beyond {', '.join(added)}" if added else ""))
+
+
+def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
+           t_start: float) -> IdentifyResult:
+    """The result of the loop (identifiability, unexplained residual, where it showed)."""
+    before, after = search.before, search.current
+    not_identified = dict(base.not_identified)
+    for name, side in base.on_bound.items():
+        if name in after.fit.names and name not in after.fit.ci95:
+            not_identified[name] = f"on its {side} bound after widening the box (no interval)"
+    poorly = poorly_identified(after, data.use_lift, not_identified)
+    reason = unexplained_reason(after.diagnosis, search.added)
+    where = None
+    if before.diagnosis.dominant_phase:
+        where = compare_in_phase(data.val_setups, before.val_residual.predictions,
+                                 after.val_residual.predictions, before.diagnosis.dominant_phase,
+                                 data.weights, data.val_masks)
+    return IdentifyResult(
+        files=data.files, validation=data.validation, weights=data.weights,
+        setups_train=data.train_setups, setups_val=data.val_setups, masks_train=data.train_masks,
+        masks_val=data.val_masks, before=before, after=after, added_effects=list(search.added),
+        candidates=search.candidates, not_identified=not_identified, poorly_identified=poorly,
+        unexplained=bool(reason), unexplained_reason=reason, notes=notes,
+        wall_s=time.perf_counter() - t_start, stop_reason=search.stop_reason,
+        where_it_showed=where)
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def identify(files: Sequence[str | Path], validate: Sequence[str | Path] = (),
+             options: IdentifyOptions = IdentifyOptions(), console=None) -> IdentifyResult:
+    """Run the loop on measurement files (see the module docstring): prepare the data,
+    initialise from it, fit the paper's model, search the effects, report."""
+    t_start = time.perf_counter()
+    t_ref = make_space(options.preset, options.prior, options.free).base.coil.t_ref_C
+    data = prepare(files, validate, options, t_ref)
+    space, init_notes = initialise_space(data, options)
+    with Progress(options.progress, console) as progress:
+        base = fit_paper_model(space, data, options, progress)
+        search = search_effects(base, data, options, progress)
+    return report(data, base, search, data.notes + init_notes + base.notes, t_start)
