@@ -39,7 +39,7 @@ from ecu_emulator.plant.materials import MU_0
 from ecu_emulator.plant.parameters import COPPER_T0_C
 
 from .events import EventSetup
-from .model import J_SAT_MAX_T, ModelSpace
+from .model import J_SAT_MAX_T, KNEE, ModelSpace
 
 #: Physical boxes [unit] of the injector model's parameters, wide enough for any
 #: solenoid injector (the fit starts from the data's values inside them).
@@ -108,12 +108,43 @@ def settled_resistance(s: EventSetup, mask: np.ndarray) -> float | None:
     return float(u.mean() / i.mean())
 
 
+def flux_balance_resistance(s: EventSetup) -> float | None:
+    """R [ohm] from the flux balance of a whole event: psi_end = integral of (u - R i) dt.
+
+    psi_end is taken as L0 i_end, with the seated inductance L0 = psi / i early in the
+    first supply run (where the integral is short and hardly depends on R); without
+    a current at the end (no sense stage) psi_end is 0.
+    """
+    if not s.switch_off or s.drive_voltage is None:
+        return None
+    on = np.nonzero(s.t_s >= 0)[0]
+    t, i = s.t_s[on], s.i_A[on]
+    _, uv = s.drive_voltage
+    dt = np.diff(t)
+    int_u = float(np.sum(uv[:dt.size] * dt))
+    int_i = float(np.sum(0.5 * (i[1:] + i[:-1]) * dt))
+    if not int_i > 0:
+        return None
+    i_end = float(np.median(i[-max(5, i.size // 50):]))
+    r = int_u / int_i
+    if i_end > 0.02 * i.max():
+        k = int(np.argmax(i > 0.2 * i.max()))
+        for _ in range(3):
+            psi_k = float(np.sum(uv[:k] * dt[:k]) - r * np.sum(0.5 * (i[1:k + 1] + i[:k]) * dt[:k]))
+            l0 = psi_k / i[k] if i[k] > 0 else 0.0
+            r = (int_u - l0 * i_end) / int_i
+    return r if r > 0 else None
+
+
 def r20_from_data(setups: Sequence[EventSetup], masks: Sequence[np.ndarray],
                   t_ref_C: float) -> float | None:
-    """Coil resistance at ``t_ref_C`` [ohm] (median over events), or None."""
+    """Coil resistance at ``t_ref_C`` [ohm] (median over events), or None: from the settled
+    u/i where the current settles, else from the flux balance of the event."""
     r20 = []
     for s, m in zip(setups, masks):
         r = settled_resistance(s, m)
+        if r is None and m.all():
+            r = flux_balance_resistance(s)
         if r is not None:
             r20.append(r * (COPPER_T0_C + t_ref_C) / (COPPER_T0_C + s.op.coil_temp_C))
     return float(np.median(r20)) if r20 else None
@@ -142,13 +173,21 @@ def stroke_from_lift(setups: Sequence[EventSetup], masks: Sequence[np.ndarray]) 
 
 
 def flux_linkage(s: EventSetup, r_ohm: float) -> np.ndarray:
-    """psi(t) = integral from 0 of (u - R i) dt [Wb] at the samples (0 before switch-on)."""
-    t, u, i = s.t_s, s.u_coil_V, s.i_A
+    """psi(t) = integral from 0 of (u - R i) dt [Wb] at the samples (0 before switch-on).
+
+    The voltage is integrated as the voltage-driven model sees it (the interval
+    rule of :func:`.events.interval_voltage`: no smearing across switching
+    edges), the current by the trapezoid rule.
+    """
+    t, i = s.t_s, s.i_A
     psi = np.zeros(t.size)
-    on = t >= 0
-    tt, e = t[on], u[on] - r_ohm * i[on]
-    if tt.size > 1:
-        psi[on] = np.concatenate([[0.0], np.cumsum(0.5 * (e[1:] + e[:-1]) * np.diff(tt))])
+    on = np.nonzero(t >= 0)[0]
+    if on.size > 1 and s.drive_voltage is not None:
+        _, uv = s.drive_voltage
+        tt, ii = t[on], i[on]
+        dt = np.diff(tt)
+        step = uv[:dt.size] * dt - r_ohm * 0.5 * (ii[1:] + ii[:-1]) * dt
+        psi[on] = np.concatenate([[0.0], np.cumsum(step)])
     return psi
 
 
@@ -222,17 +261,22 @@ def static_current(space: ModelSpace, values: dict, pts: PsiPoints) -> np.ndarra
     return theta / n
 
 
+#: Starts of the static fit (residual gap, turns as factors on the start values): the
+#: turns are fixed only through the iron's saturation, and the fit has local minima in them.
+STATIC_STARTS = tuple((g, n) for n in (1.0, 0.5, 2.0, 4.0) for g in (1.0, 0.3, 3.0))
+
+
 def fit_static_magnetics(space: ModelSpace, pts: PsiPoints, sigma_i_A: float,
                          names: Sequence[str] = PSI_PARAMETERS) -> tuple[dict, float]:
     """Least squares of the static current at the psi-i points; (values, RMS / sigma_i)."""
     names = [n for n in names if n in space.specs]
     lo, hi = space.bounds(names)
     best = None
-    for start_gap in (1.0, 0.3, 3.0):
+    for start_gap, start_n in STATIC_STARTS:
         vals0 = dict(space.values)
-        g = space.specs["magnetic.g_residual_m"]
-        vals0["magnetic.g_residual_m"] = float(np.clip(vals0["magnetic.g_residual_m"] * start_gap,
-                                                       g.lo, g.hi))
+        for name, f in (("magnetic.g_residual_m", start_gap), ("coil.n_turns", start_n)):
+            spec = space.specs[name]
+            vals0[name] = float(np.clip(vals0[name] * f, spec.lo, spec.hi))
         z0 = np.clip(space.z_of(names, vals0), lo + 1e-6, hi - 1e-6)
 
         def res(z: np.ndarray) -> np.ndarray:
@@ -249,6 +293,61 @@ def fit_static_magnetics(space: ModelSpace, pts: PsiPoints, sigma_i_A: float,
     if best is None:
         return dict(space.values), math.inf
     return best_vals, float(math.sqrt(2 * best.cost / max(pts.i_A.size, 1)))
+
+
+#: Magnetic descriptions tried, simplest first: the paper's three materials (arctan
+#: law), one iron path (arctan), one iron path with a knee-shape parameter.
+MAGNETIC_VARIANTS = ("paper", "single", "single-knee")
+#: A later (richer) variant must cut the held-out static error by this fraction.
+VARIANT_GAIN = 0.10
+
+
+def apply_variant(space: ModelSpace, variant: str) -> None:
+    """Switch ``space`` to a magnetic description of :data:`MAGNETIC_VARIANTS`."""
+    if variant != "paper":
+        space.use_single_iron(knee=variant == "single-knee")
+
+
+def choose_magnetics(space: ModelSpace, setups, masks, val_setups, val_masks, sigma_i_A: float,
+                     sigma_x_m: float) -> list[str]:
+    """Fit each magnetic description to the training psi-i points, keep the one with the
+    lowest error on the held-out events' points (a richer one only when it cuts that
+    error by :data:`VARIANT_GAIN`); sets ``space`` to it. Returns notes."""
+    t_ref = space.base.coil.t_ref_C
+    stroke = space.values["mechanics.stroke_m"]
+    r20 = space.values["coil.r20_ohm"]
+    pts = psi_points(setups, masks, r20, t_ref, stroke, sigma_x_m)
+    val_pts = psi_points(val_setups, val_masks, r20, t_ref, stroke, sigma_x_m)
+    if pts is None or val_pts is None:
+        return []
+    if space.preset != "injector" or not {"magnetic.a_gap_m2", "coil.n_turns"} <= set(space.free):
+        variants = ("paper",)
+    else:
+        variants = MAGNETIC_VARIANTS
+    rows = []
+    for variant in variants:
+        sp = space.copy()
+        apply_variant(sp, variant)
+        names = [n for n in PSI_PARAMETERS + ("magnetic.a_core_m2", KNEE) if n in sp.free]
+        before = static_current(sp, sp.values, pts)
+        rms0 = float(np.sqrt(np.mean((before - pts.i_A) ** 2)) / sigma_i_A)
+        vals, rms1 = fit_static_magnetics(sp, pts, sigma_i_A, names)
+        if not rms1 < rms0:
+            vals, rms1 = dict(sp.values), rms0
+        err = static_current(sp, vals, val_pts) - val_pts.i_A
+        rows.append((variant, names, vals, rms1, float(np.sqrt(np.mean(err ** 2)) / sigma_i_A)))
+    chosen = rows[0]
+    for row in rows[1:]:
+        if row[4] < (1 - VARIANT_GAIN) * chosen[4]:
+            chosen = row
+    variant, names, vals, _, _ = chosen
+    apply_variant(space, variant)
+    for n in names:
+        space.values[n] = vals[n]
+    table = "; ".join(f"{v}: {tr:.3g} (train) / {va:.3g} (held out)" for v, _, _, tr, va in rows)
+    return [f"magnetic description from {pts.i_A.size} psi-i points at the two stops, static "
+            f"current error in noise levels: {table}; chosen: {variant} ("
+            + ", ".join(f"{n.split('.')[-1]} {vals[n]:.4g}" for n in names) + ")"]
 
 
 # --------------------------------------------------------------------------- 4. forces
@@ -326,8 +425,14 @@ def widen_boxes(space: ModelSpace) -> None:
 
 
 def initialise(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequence[np.ndarray],
-               sigma_i_A: float, sigma_x_m: float) -> list[str]:
-    """Start values and boxes from the training data (see the module docstring); notes."""
+               sigma_i_A: float, sigma_x_m: float,
+               val_setups: Sequence[EventSetup] | None = None,
+               val_masks: Sequence[np.ndarray] | None = None) -> list[str]:
+    """Start values and boxes from the training data (see the module docstring); notes.
+
+    The held-out events (``val_setups``, default: the training ones) choose the
+    magnetic description (:func:`choose_magnetics`).
+    """
     notes: list[str] = []
     t_ref = space.base.coil.t_ref_C
     widen_boxes(space)
@@ -336,7 +441,8 @@ def initialise(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequence[
     if r20 is not None and "coil.r20_ohm" in free:
         f_lo, f_hi = MEASURED_BOX["coil.r20_ohm"]
         _box(space, "coil.r20_ohm", r20, r20 * f_lo, r20 * f_hi, "data: settled u/i")
-        notes.append(f"coil resistance from the settled u/i: {r20:.4g} ohm at {t_ref:g} degC")
+        notes.append(f"coil resistance from the settled u/i or the flux balance: {r20:.4g} ohm "
+                     f"at {t_ref:g} degC")
     stroke = stroke_from_lift(setups, masks)
     spec = space.specs["mechanics.stroke_m"]
     if stroke is not None and "mechanics.stroke_m" in free:
@@ -349,18 +455,8 @@ def initialise(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequence[
         space.specs["mechanics.stroke_m"] = dataclasses.replace(
             spec, lo=spec.prior * f_lo, hi=min(spec.prior * f_hi, 0.0199))
     stroke = space.values["mechanics.stroke_m"]
-    pts = psi_points(setups, masks, space.values["coil.r20_ohm"], t_ref, stroke, sigma_x_m)
-    if pts is not None:
-        names = [n for n in PSI_PARAMETERS if n in free]
-        before = static_current(space, space.values, pts)
-        rms0 = float(np.sqrt(np.mean((before - pts.i_A) ** 2)) / sigma_i_A)
-        vals, rms1 = fit_static_magnetics(space, pts, sigma_i_A, names)
-        if rms1 < rms0:
-            for n in names:
-                space.values[n] = vals[n]
-            notes.append(f"magnetic circuit from {pts.i_A.size} psi-i points at the two stops "
-                         f"(static current error {rms0:.3g} -> {rms1:.3g} noise levels): "
-                         + ", ".join(f"{n.split('.')[-1]} {vals[n]:.4g}" for n in names))
+    notes += choose_magnetics(space, setups, masks, val_setups or setups, val_masks or masks,
+                              sigma_i_A, sigma_x_m)
     seat, pole = release_forces(setups, masks, space.values, space, stroke, sigma_x_m, t_ref)
     mech = mechanics_from_releases(seat, pole, stroke, space.values["mechanics.k_gas_N_per_bar"])
     for name, v in mech.items():

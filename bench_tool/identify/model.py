@@ -267,10 +267,31 @@ class ModelSpace:
     #: power stage plays no part); ``pattern``: the modelled power stage is
     #: driven with the drive pattern read from the record
     drive: str = "recorded"
+    #: ``paper``: core, casing and plunger each with its own B-H curve and area (the
+    #: paper's Fig. 3); ``single``: one iron path, casing and plunger take the core's
+    #: curve and area (what terminal data can tell apart)
+    iron: str = "paper"
 
     def copy(self) -> "ModelSpace":
         return ModelSpace(self.base, dict(self.specs), dict(self.values), tuple(self.free),
-                          self.preset, list(self.notes), self.drive)
+                          self.preset, list(self.notes), self.drive, self.iron)
+
+    # --- magnetic description
+    def use_single_iron(self, knee: bool = False) -> None:
+        """One iron path (:attr:`iron` ``single``) with the core's area free; with ``knee``
+        the core's B-H curve gets a knee-shape parameter (:func:`knee_bh_curve`)."""
+        self.iron = "single"
+        extra = ["magnetic.a_core_m2"]
+        if knee:
+            self.specs[KNEE] = ParamSpec(KNEE, "-", 1.5, 0.3, 8.0, True,
+                                         "knee shape of the core's B-H curve (fitted)",
+                                         group="magnetic",
+                                         description="knee sharpness s of J = J_s x/(1+x^s)^(1/s)")
+            self.values[KNEE] = 1.5
+            extra.append(KNEE)
+        a = self.specs["magnetic.a_core_m2"]
+        self.specs["magnetic.a_core_m2"] = dataclasses.replace(a, lo=a.prior / 20, hi=a.prior * 20)
+        self.free = tuple(self.free) + tuple(n for n in extra if n not in self.free)
 
     # --- effects
     @property
@@ -317,7 +338,10 @@ class ModelSpace:
 
     # --- to the plant
     def bh_key(self, values: Mapping[str, float]) -> tuple[float, ...]:
-        return tuple(values[f"magnetic.{m}.{p}"] for m in MATERIALS for p in ("mu_r", "j_sat_T"))
+        """(mu_r, J_s, knee) of core, casing, plunger (knee 0: the arctan law)."""
+        mats = ("core",) * 3 if self.iron == "single" else MATERIALS
+        return tuple(values.get(f"magnetic.{m}.{p}", 0.0) for m in mats
+                     for p in ("mu_r", "j_sat_T", "knee"))
 
     def effects_key(self, values: Mapping[str, float]) -> tuple[tuple[str, float], ...]:
         return tuple((e, values[f"effect.{e}"]) for e in self.effects if values[f"effect.{e}"] > 0)
@@ -330,12 +354,30 @@ class ModelSpace:
     def build_params(self, values: Mapping[str, float]) -> InjectorParameters:
         changes = {n: v for n, v in values.items()
                    if not n.startswith("effect.") and n.count(".") == 1}
+        if self.iron == "single":
+            a = values["magnetic.a_core_m2"]
+            changes |= {"magnetic.a_casing_m2": a, "magnetic.a_plunger_m2": a}
         params = self.base.with_changes(**changes)
         curves = _curves(self.bh_key(values))
         return dataclasses.replace(params, magnetic=dataclasses.replace(params.magnetic, **curves))
 
     def build_effects(self, values: Mapping[str, float]) -> tuple:
         return tuple(make_effect(e, s) for e, s in self.effects_key(values))
+
+
+#: Name of the knee-shape parameter of the core's B-H curve (single iron path only).
+KNEE = "magnetic.core.knee"
+
+
+def knee_bh_curve(name: str, mu_r_initial: float, j_sat_T: float, knee: float) -> BHCurve:
+    """B = mu_0 H + J_s x / (1 + x^s)^(1/s), x = (mu_r - 1) mu_0 H / J_s: a saturating
+    curve with initial permeability mu_r, saturation polarisation J_s and knee sharpness
+    s (s = 1: the Froehlich-Kennelly law; large s: a sharp knee). Sampled like
+    :func:`~ecu_emulator.plant.saturating_curve`."""
+    h = np.concatenate([[0.0], np.geomspace(1.0, 4e5, 79)])
+    x = (mu_r_initial - 1) * MU_0 * h / j_sat_T
+    b = MU_0 * h + j_sat_T * x / (1 + x ** knee) ** (1 / knee)
+    return BHCurve(name=name, h_A_per_m=tuple(h), b_T=tuple(b), source="fitted (knee shape)")
 
 
 _CURVE_CACHE: dict[tuple[float, ...], dict[str, BHCurve]] = {}
@@ -349,9 +391,12 @@ def _curves(key: tuple[float, ...]) -> dict[str, BHCurve]:
             _CURVE_CACHE.clear()
         got = {}
         for k, m in enumerate(MATERIALS):
-            mu_r, j_sat = key[2 * k], key[2 * k + 1]
-            got[m] = saturating_curve(m, mu_r_initial=max(mu_r, 1.001), j_sat_T=j_sat,
-                                      source="fitted (bench_tool.identify)")
+            mu_r, j_sat, knee = key[3 * k], key[3 * k + 1], key[3 * k + 2]
+            if knee > 0:
+                got[m] = knee_bh_curve(m, max(mu_r, 1.001), j_sat, knee)
+            else:
+                got[m] = saturating_curve(m, mu_r_initial=max(mu_r, 1.001), j_sat_T=j_sat,
+                                          source="fitted (bench_tool.identify)")
         _CURVE_CACHE[key] = got
     return got
 

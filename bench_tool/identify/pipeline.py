@@ -317,7 +317,7 @@ def initialise_space(data: LoopData, opts: IdentifyOptions) -> tuple[ModelSpace,
                      "stage plays no part)")
     if opts.from_data:
         notes += initialise(space, data.train_setups, data.train_masks, data.weights.sigma_i_A,
-                            data.weights.sigma_x_m)
+                            data.weights.sigma_x_m, data.val_setups, data.val_masks)
     return space, notes
 
 
