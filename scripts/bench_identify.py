@@ -28,8 +28,22 @@ the plant that produced the data, once with each table, at three operating
 points: true bouncing energy of the first cycle after the (power-up)
 reinitialisation and cycles until within 10 % of the achievable reduction.
 
+``--foreign N`` runs the loop on N random injectors of the independent truth
+family (``tests/truth_injector``: its own solve_ivp model, Froehlich-Kennelly
+B-H, its own driver; nothing shared with the plant the loop fits): 12 events
+each, 5 mA / 1 um noise, every second injector with the sense stage, drive
+edges on the 100 kHz acquisition grid (the FPGA switches synchronously, as
+the measurement format's reader assumes). Cases: effect-free (N); with
+``--effects``, each library effect at a drawn strength of 5-30 noise levels
+on its own injector, and the elastic pole stop (outside the library) at 10;
+current-only copies of the first ``--current-only`` injectors. The table
+gives held-out current / lift RMS in noise levels before and after, stroke
+and R20 errors, the effects added, interval coverage of the parameters both
+models share, and the wall time per case.
+
 Usage: ``scripts/bench_identify.py [--out FILE.json] [--events N] [--sweep]
-[--closed-loop EFFECT STRENGTH [--full-grid]]``.
+[--closed-loop EFFECT STRENGTH [--full-grid]] [--foreign N [--effects]
+[--current-only K]]``.
 """
 
 from __future__ import annotations
@@ -53,11 +67,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--closed-loop", nargs=2, metavar=("EFFECT", "STRENGTH"),
                     help="tables from the uncorrected and corrected model on the truth plant")
     ap.add_argument("--full-grid", action="store_true", help="calibrate on the shipped grid")
+    ap.add_argument("--foreign", type=int, metavar="N",
+                    help="the loop on N injectors of the independent truth family")
+    ap.add_argument("--effects", action="store_true",
+                    help="with --foreign: every library effect and one outside it")
+    ap.add_argument("--current-only", type=int, default=1, metavar="K",
+                    help="with --foreign: current-only copies of the first K injectors (default 1)")
     ns = ap.parse_args(argv)
     if ns.events < 3:
         print("bench_identify: --events must be >= 3", file=sys.stderr)
         return 2
     from bench_tool.identify.evaluate import Watchdog
+    if ns.foreign is not None:
+        if ns.foreign < 0:
+            print("bench_identify: --foreign must be >= 0", file=sys.stderr)
+            return 2
+        with Watchdog():
+            return foreign(ns.foreign, ns.events, ns.effects, ns.current_only, ns.out)
     if ns.sweep:
         with Watchdog():
             return sweep(ns.events, ns.out)
@@ -214,6 +240,187 @@ def sweep(events: int, out_path: Path | None) -> int:
         out_path.parent.mkdir(parents=True, exist_ok=True)
         out_path.write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
     return 0
+
+
+# --------------------------------------------------------------------------- --foreign
+
+#: Parameters the fitted model and the truth injector share one to one
+#: (fitted name -> truth summary / mechanics field).
+SHARED = {"coil.r20_ohm": ("coil", "r20_ohm"), "coil.n_turns": ("magnetics", "n_turns"),
+          "mechanics.stroke_m": ("mechanics", "stroke_m"),
+          "mechanics.mass_kg": ("mechanics", "mass_kg"),
+          "mechanics.k_spring_N_per_m": ("mechanics", "k_spring_N_per_m"),
+          "mechanics.f_preload_N": ("mechanics", "preload_N"),
+          "mechanics.k_gas_N_per_bar": ("mechanics", "k_gas_N_per_bar"),
+          "mechanics.k_damping_Ns_per_m": ("mechanics", "damping_Ns_per_m"),
+          "mechanics.k_res_upper": ("mechanics", "e_pole"),
+          "mechanics.k_res_lower": ("mechanics", "e_seat")}
+LIBRARY = ("eddy_current", "stop_adhesion", "lift_dependent_gas_force", "hysteresis",
+           "flux_leakage")
+
+
+def _on_grid(spec, rate: float = 100e3):
+    """The event with its drive edges on the acquisition grid."""
+    import dataclasses
+
+    def q(t: float) -> float:
+        return round(t * rate) / rate
+
+    ch = {"t_inj_s": q(spec.t_inj_s), "t_after_s": q(spec.t_after_s)}
+    for p, b in (("t_p_open_s", "t_b_open_s"), ("t_p_close_s", "t_b_close_s")):
+        if getattr(spec, b) > 0:
+            a = q(getattr(spec, p))
+            ch[p] = a
+            ch[b] = max(q(getattr(spec, p) + getattr(spec, b)) - a, 1.0 / rate)
+    return dataclasses.replace(spec, **ch)
+
+
+def _foreign_cases(n: int, with_effects: bool, current_only: int) -> list[dict]:
+    import numpy as np
+    cases = [{"case": f"effect-free #{k}", "seed": k, "effect": None, "levels": 0.0, "lift": True}
+             for k in range(n)]
+    cases += [{"case": f"current only #{k}", "seed": k, "effect": None, "levels": 0.0,
+               "lift": False} for k in range(min(current_only, n))]
+    if with_effects:
+        rng = np.random.default_rng(10)
+        for j, name in enumerate(LIBRARY):
+            cases.append({"case": name, "seed": 100 + j, "effect": name,
+                          "levels": float(rng.uniform(5.0, 30.0)), "lift": True})
+        cases.append({"case": "outside: elastic pole stop", "seed": 120,
+                      "effect": "elastic_pole_stop", "levels": 10.0, "lift": True})
+    return cases
+
+
+def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
+    import math
+
+    from bench_tool.identify.pipeline import IdentifyOptions, identify
+    from truth_injector import (draw_events, draw_injector, knob_for_noise_levels,
+                                simulate_events, write_case)
+
+    seed = case["seed"]
+    draw = draw_injector(seed, sense_stage=bool(seed % 2))
+    inj = draw.injector
+    specs = [_on_grid(s) for s in draw_events(inj, events, seed)]
+    knob = None
+    if case["effect"]:
+        knob = knob_for_noise_levels(inj, specs, case["effect"], case["levels"], rel_tol=0.15)
+        inj = inj.with_effect(case["effect"], knob)
+    path = tmp / f"case{seed}{'' if case['lift'] else '_i'}.csv"
+    write_case(path, inj, specs, seed, traces=simulate_events(inj, specs), with_lift=case["lift"])
+    t0 = time.perf_counter()
+    r = identify([path], options=IdentifyOptions(progress=False))
+    wall = time.perf_counter() - t0
+    d = r.to_dict()
+    noise_i, noise_x = 5e-3, 1e-6
+    row = {**case, "knob": knob, "sense_stage": bool(seed % 2), "added": d["added_effects"],
+           "wall_s": round(wall, 1), "unexplained": d["unexplained"],
+           "not_identified": sorted(d["not_identified"]),
+           "poorly_identified": sorted(d["poorly_identified"])}
+    for k in ("before", "after"):
+        a = d[k]
+        row[f"{k}_current"] = a["current_rms_A"] / noise_i
+        row[f"{k}_lift"] = a["lift_rms_m"] / noise_x if a["lift_rms_m"] is not None else None
+    params = d["parameters"]
+    truth = {name: getattr(getattr(inj, group), attr) for name, (group, attr) in SHARED.items()}
+    row["stroke_err_pct"] = 100 * (params["mechanics.stroke_m"]["value"] / truth["mechanics.stroke_m"] - 1)
+    row["r20_err_pct"] = 100 * (params["coil.r20_ohm"]["value"] / truth["coil.r20_ohm"] - 1)
+    covered = {}
+    for name, v in truth.items():
+        ci = params.get(name, {}).get("ci95")
+        if ci and all(map(math.isfinite, ci)):
+            covered[name] = bool(ci[0] <= v <= ci[1])
+    row["covered"] = covered
+    w = d.get("where_it_showed")
+    if w:
+        ch = "lift" if w.get("lift_excess_before") and case["effect"] in (
+            "stop_adhesion", "lift_dependent_gas_force") else "current"
+        b, a = w.get(f"{ch}_excess_before"), w.get(f"{ch}_excess_after")
+        row["where_cut"] = (b / a if a else math.inf) if b else None
+    row["magnetics"] = next((n for n in d["notes"] if n.startswith("magnetic description")), "")
+    return row
+
+
+def _fmt(v, spec=".2f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def foreign(n: int, events: int, with_effects: bool, current_only: int,
+            out_path: Path | None) -> int:
+    """The loop on injectors of the independent truth family (see the module docstring)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+    cases = _foreign_cases(n, with_effects, current_only)
+    rows = []
+    t_all = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp, Progress(
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TimeElapsedColumn(), console=Console(stderr=True)) as bar:
+        task = bar.add_task("foreign injectors", total=len(cases))
+        for case in cases:
+            bar.update(task, description=f"{case['case']:28s}")
+            rows.append(_run_foreign_case(case, events, Path(tmp)))
+            r = rows[-1]
+            bar.console.print(
+                f"{r['case']:28s} sense={'y' if r['sense_stage'] else 'n'} "
+                f"I {_fmt(r['before_current'])}->{_fmt(r['after_current'])}  "
+                f"x {_fmt(r['before_lift'])}->{_fmt(r['after_lift'])} (noise levels)  "
+                f"stroke {r['stroke_err_pct']:+.2f} %  R20 {r['r20_err_pct']:+.2f} %  "
+                f"added {','.join(r['added']) or '-'}  cover "
+                f"{sum(r['covered'].values())}/{len(r['covered'])}  {r['wall_s']} s")
+            bar.advance(task)
+    total_s = time.perf_counter() - t_all
+    summary = _foreign_summary(rows, total_s)
+    for line in summary["lines"]:
+        print(line)
+    if out_path:
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        out_path.write_text(json.dumps({"rows": rows, "summary": summary}, indent=2) + "\n",
+                            encoding="utf-8")
+    return 0
+
+
+def _foreign_summary(rows: list[dict], total_s: float) -> dict:
+    free = [r for r in rows if r["effect"] is None and r["lift"]]
+    ok = [r for r in free if r["after_current"] <= 2 and (r["after_lift"] or 0) <= 2]
+    cov = [v for r in free for v in r["covered"].values()]
+    lib = [r for r in rows if r["effect"] in LIBRARY]
+    named = [r for r in lib if r["added"][:1] == [r["effect"]]]
+    out = [r for r in rows if r["effect"] == "elastic_pole_stop"]
+    cur = [r for r in rows if not r["lift"]]
+    s = {
+        "effect_free": len(free), "effect_free_at_2x_noise": len(ok),
+        "stroke_within_3pct": sum(abs(r["stroke_err_pct"]) <= 3 for r in free),
+        "r20_within_2pct": sum(abs(r["r20_err_pct"]) <= 2 for r in free),
+        "effect_free_nothing_added": sum(not r["added"] for r in free),
+        "coverage": (sum(cov) / len(cov)) if cov else None, "coverage_n": len(cov),
+        "library_cases": len(lib), "library_named_right": len(named),
+        "library_cut_3x": sum((r.get("where_cut") or 0) >= 3 for r in named),
+        "outside_cases": len(out), "outside_claimed": sum(bool(r["added"]) for r in out),
+        "current_only": len(cur),
+        "current_only_named_unidentified": sum(bool(r["not_identified"] or r["poorly_identified"])
+                                               for r in cur),
+        "max_case_s": max((r["wall_s"] for r in rows), default=0.0), "total_s": round(total_s, 1),
+    }
+    lines = [
+        f"effect-free: {s['effect_free_at_2x_noise']}/{s['effect_free']} at <= 2x noise "
+        f"(current and lift); stroke within 3 %: {s['stroke_within_3pct']}/{s['effect_free']}; "
+        f"R20 within 2 %: {s['r20_within_2pct']}/{s['effect_free']}; nothing added: "
+        f"{s['effect_free_nothing_added']}/{s['effect_free']}",
+        f"interval coverage (shared parameters, effect-free): "
+        f"{_fmt(s['coverage'], '.0%')} of {s['coverage_n']}",
+        f"library effects named right: {s['library_named_right']}/{s['library_cases']} "
+        f"(cut >= 3x where it shows: {s['library_cut_3x']})",
+        f"outside the library: claimed {s['outside_claimed']}/{s['outside_cases']}",
+        f"current only: {s['current_only_named_unidentified']}/{s['current_only']} name "
+        "parameters they cannot identify",
+        f"slowest case {s['max_case_s']:.0f} s (target < 60 s per fit); whole run "
+        f"{s['total_s']:.0f} s",
+    ]
+    s["lines"] = lines
+    return s
 
 
 if __name__ == "__main__":

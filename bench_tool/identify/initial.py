@@ -263,7 +263,7 @@ def static_current(space: ModelSpace, values: dict, pts: PsiPoints) -> np.ndarra
 
 #: Starts of the static fit (residual gap, turns as factors on the start values): the
 #: turns are fixed only through the iron's saturation, and the fit has local minima in them.
-STATIC_STARTS = tuple((g, n) for n in (1.0, 0.5, 2.0, 4.0) for g in (1.0, 0.3, 3.0))
+STATIC_STARTS = ((1.0, 1.0), (0.3, 1.0), (3.0, 1.0), (1.0, 0.5), (1.0, 2.0), (1.0, 4.0))
 
 
 def fit_static_magnetics(space: ModelSpace, pts: PsiPoints, sigma_i_A: float,
@@ -284,7 +284,7 @@ def fit_static_magnetics(space: ModelSpace, pts: PsiPoints, sigma_i_A: float,
             return (static_current(space, v, pts) - pts.i_A) / sigma_i_A
 
         try:
-            sol = least_squares(res, z0, bounds=(lo, hi), x_scale=1.0, max_nfev=200)
+            sol = least_squares(res, z0, bounds=(lo, hi), x_scale=1.0, max_nfev=80)
         except ValueError:
             continue
         if best is None or sol.cost < best.cost:
