@@ -111,6 +111,11 @@ def add_identify_subcommands(subparsers) -> None:
                      help="function evaluations per fit (default 40)")
     ide.add_argument("--no-lift", action="store_true", help="ignore recorded lift")
     ide.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ide.add_argument("--drive", choices=("recorded", "pattern"), default="recorded",
+                     help="drive the model's coil with the recorded coil voltage (default) or "
+                          "its own power stage with the pattern read from the record")
+    ide.add_argument("--no-init", action="store_true",
+                     help="start from the model preset's values, not from the data")
     ide.set_defaults(handler=cmd_identify)
 
 
@@ -208,7 +213,8 @@ def cmd_identify(args: argparse.Namespace, console=None) -> int:
             raise ValueError("--max-effects must be >= 0")
         opts = IdentifyOptions(preset=args.model, prior=prior, free=free, candidates=cands,
                                use_lift=not args.no_lift, max_iter=args.max_iter,
-                               max_effects=args.max_effects,
+                               max_effects=args.max_effects, drive=args.drive,
+                               from_data=not args.no_init,
                                progress=not args.no_progress and sys.stderr.isatty())
         from .identify.evaluate import Watchdog
         with Watchdog():

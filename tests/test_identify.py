@@ -127,7 +127,9 @@ def test_effect_outside_the_library_is_not_claimed(tmp_path, case):
     kw = ({"truth_curves": {"plunger": knee_curve("plunger", 1200.0, 1.45, 6.0, "sharp knee")}}
           if case == "plunger_knee" else {"truth_changes": {"power_stage.u_sense_V": 3.0}})
     path, _ = simulate_measurement(_config("none", 0.0, seed=11), tmp_path / f"{case}.csv", **kw)
-    r = _identify(path)
+    # the sense stage is outside the model only where the model drives its own power stage
+    # (driven with the recorded coil voltage, the power stage plays no part: next test)
+    r = _identify(path, drive="pattern") if case == "sense_voltage" else _identify(path)
     assert r.unexplained                      # clear structure is left, and said so
     assert r.unexplained_reason
     if r.added_effects:
@@ -137,6 +139,17 @@ def test_effect_outside_the_library_is_not_claimed(tmp_path, case):
         assert all(c.val_gain >= 0.05 and c.noise_p < 0.01 for c in accepted)
     else:
         assert r.after.val_residual.sse == r.before.val_residual.sse
+
+
+def test_recorded_coil_voltage_leaves_no_residual_from_an_unknown_sense_stage(tmp_path):
+    """The same 3 V sense stage, with the model driven by the recorded coil voltage (the
+    default, as the paper's observer): nothing is left to explain and nothing is added."""
+    path, _ = simulate_measurement(_config("none", 0.0, seed=11), tmp_path / "sense.csv",
+                                   truth_changes={"power_stage.u_sense_V": 3.0})
+    r = _identify(path)
+    assert r.added_effects == []
+    assert not r.unexplained
+    assert r.before.diagnosis.current_ratio < 1.2 and r.before.diagnosis.lift_ratio < 1.2
 
 
 def test_current_only_data_works_and_names_what_it_cannot_identify(tmp_path):

@@ -17,6 +17,7 @@ import pytest
 import truth_injector
 
 from bench_tool.identify.basefit import PHYSICAL_LIMITS, on_bounds, widen
+from bench_tool.identify.fit import weak_directions
 from bench_tool.identify.initial import (flux_linkage, fit_static_magnetics, initialise,
                                          psi_points, static_current)
 from bench_tool.identify.model import KNEE, make_space
@@ -200,3 +201,14 @@ def test_initialise_uses_only_training_samples(foreign_file):
                        data.weights.sigma_x_m)
     assert not any("lift plateau" in n for n in notes)
     assert space.values["mechanics.stroke_m"] == default_injector().mechanics.stroke_m
+
+
+def test_weak_directions_name_the_combination_the_data_cannot_fix():
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal(500)
+    J = np.column_stack([a, a * (1 + 1e-9), 10 * rng.standard_normal(500)])
+    weak = weak_directions(J, ["turns", "area", "stroke"])
+    assert len(weak) == 1
+    se, combo = weak[0]
+    assert se > 1e3 and set(combo) == {"turns", "area"}
+    assert weak_directions(J[:, 2:], ["stroke"]) == []

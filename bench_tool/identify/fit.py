@@ -261,6 +261,25 @@ def identifiable(J: np.ndarray, names: Sequence[str], max_se: float = 0.05) -> t
     return [names[k] for k in keep], dropped
 
 
+def weak_directions(J: np.ndarray, names: Sequence[str], max_se: float = 1.0,
+                    share: float = 0.2) -> list[tuple[float, dict[str, float]]]:
+    """Parameter combinations the data cannot fix: right singular vectors of the
+    noise-normalised Jacobian whose standard error (1 / singular value, natural units,
+    unit noise) exceeds ``max_se``, as (se, {name: weight}) with the names whose squared
+    weight is at least ``share``. An empty list: every combination is fixed to better
+    than ``max_se`` by noise alone."""
+    if J.size == 0:
+        return []
+    _, sv, vt = np.linalg.svd(J, full_matrices=False)
+    out = []
+    for k, s in enumerate(sv):
+        se = math.inf if s <= 0 else 1.0 / s
+        if se > max_se:
+            v = vt[k]
+            out.append((se, {n: float(w) for n, w in zip(names, v) if w * w >= share}))
+    return out
+
+
 def fit(objective: Objective, names: Sequence[str], start: Mapping[str, float] | None = None,
         max_iter: int = 30, progress: Progress | None = None, label: str = "fit",
         ftol: float = 1e-6, xtol: float = 1e-6, initial_step: float = 0.05) -> FitResult:

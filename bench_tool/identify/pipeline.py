@@ -34,7 +34,8 @@ from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, sc
 from .events import EventSetup, setup_event
 from .basefit import fit_base
 from .initial import initialise
-from .fit import FitResult, Objective, Progress, Weights, fit, identifiable, jacobian
+from .fit import (FitResult, Objective, Progress, Weights, fit, identifiable, jacobian,
+                  weak_directions)
 from .measurement import Measurement, read_measurement
 from .metrics import noise_sigma
 from .model import ModelSpace, make_space
@@ -624,6 +625,13 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
         if name in after.fit.names and name not in after.fit.ci95:
             not_identified[name] = f"on its {side} bound after widening the box (no interval)"
     poorly = poorly_identified(after, data.use_lift, not_identified)
+    for se, combo in weak_directions(after.fit.jac, after.fit.names):
+        what = " + ".join(f"{w:+.2f} {n}" for n, w in combo.items())
+        notes = notes + [f"not identifiable from these data: the combination {what} "
+                         f"(standard error {se:.3g} in natural units from noise alone)"]
+        for name in combo:
+            poorly.setdefault(name, "part of a combination the data cannot fix "
+                                    "(Jacobian singular value)")
     reason = unexplained_reason(after.diagnosis, search.added)
     where = None
     if before.diagnosis.dominant_phase:
