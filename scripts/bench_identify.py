@@ -308,13 +308,13 @@ def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
         inj = inj.with_effect(case["effect"], knob)
     path = tmp / f"case{seed}{'' if case['lift'] else '_i'}.csv"
     write_case(path, inj, specs, seed, traces=simulate_events(inj, specs), with_lift=case["lift"])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     r = identify([path], options=IdentifyOptions(progress=False))
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     d = r.to_dict()
     noise_i, noise_x = 5e-3, 1e-6
     row = {**case, "knob": knob, "sense_stage": bool(seed % 2), "added": d["added_effects"],
-           "wall_s": round(wall, 1), "unexplained": d["unexplained"],
+           "wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "unexplained": d["unexplained"],
            "not_identified": sorted(d["not_identified"]),
            "poorly_identified": sorted(d["poorly_identified"])}
     for k in ("before", "after"):
@@ -369,7 +369,8 @@ def foreign(n: int, events: int, with_effects: bool, current_only: int,
                 f"x {_fmt(r['before_lift'])}->{_fmt(r['after_lift'])} (noise levels)  "
                 f"stroke {r['stroke_err_pct']:+.2f} %  R20 {r['r20_err_pct']:+.2f} %  "
                 f"added {','.join(r['added']) or '-'}  cover "
-                f"{sum(r['covered'].values())}/{len(r['covered'])}  {r['wall_s']} s")
+                f"{sum(r['covered'].values())}/{len(r['covered'])}  {r['wall_s']} s "
+                f"({r['cpu_s']} s CPU)")
             bar.advance(task)
     total_s = time.perf_counter() - t_all
     summary = _foreign_summary(rows, total_s)
@@ -402,7 +403,9 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         "current_only": len(cur),
         "current_only_named_unidentified": sum(bool(r["not_identified"] or r["poorly_identified"])
                                                for r in cur),
-        "max_case_s": max((r["wall_s"] for r in rows), default=0.0), "total_s": round(total_s, 1),
+        "max_case_s": max((r["wall_s"] for r in rows), default=0.0),
+        "max_case_cpu_s": max((r["cpu_s"] for r in rows), default=0.0),
+        "load_average": os.getloadavg()[0], "total_s": round(total_s, 1),
     }
     lines = [
         f"effect-free: {s['effect_free_at_2x_noise']}/{s['effect_free']} at <= 2x noise "
@@ -416,8 +419,9 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         f"outside the library: claimed {s['outside_claimed']}/{s['outside_cases']}",
         f"current only: {s['current_only_named_unidentified']}/{s['current_only']} name "
         "parameters they cannot identify",
-        f"slowest case {s['max_case_s']:.0f} s (target < 60 s per fit); whole run "
-        f"{s['total_s']:.0f} s",
+        f"slowest case {s['max_case_s']:.0f} s wall, {s['max_case_cpu_s']:.0f} s CPU (target "
+        f"< 60 s per fit); whole run {s['total_s']:.0f} s; load average "
+        f"{s['load_average']:.1f} on {os.cpu_count()} cores",
     ]
     s["lines"] = lines
     return s

@@ -270,6 +270,8 @@ def fit_static_magnetics(space: ModelSpace, pts: PsiPoints, sigma_i_A: float,
                          names: Sequence[str] = PSI_PARAMETERS) -> tuple[dict, float]:
     """Least squares of the static current at the psi-i points; (values, RMS / sigma_i)."""
     names = [n for n in names if n in space.specs]
+    if not names:
+        return dict(space.values), math.inf
     lo, hi = space.bounds(names)
     best = None
     for start_gap, start_n in STATIC_STARTS:

@@ -333,7 +333,10 @@ class ModelSpace:
         return out
 
     def bounds(self, names: Iterable[str]) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = zip(*(self.specs[n].z_bounds() for n in names))
+        pairs = [self.specs[n].z_bounds() for n in names]
+        if not pairs:
+            return np.zeros(0), np.zeros(0)
+        lo, hi = zip(*pairs)
         return np.array(lo), np.array(hi)
 
     # --- to the plant
