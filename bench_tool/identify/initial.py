@@ -39,6 +39,7 @@ from ecu_emulator.plant.materials import MU_0
 from ecu_emulator.plant.parameters import COPPER_T0_C
 
 from .events import EventSetup
+from .fit import Objective, Weights
 from .model import J_SAT_MAX_T, KNEE, ModelSpace
 
 #: Physical boxes [unit] of the injector model's parameters, wide enough for any
@@ -382,14 +383,15 @@ def release_forces(setups: Sequence[EventSetup], masks: Sequence[np.ndarray], va
     return seat, pole
 
 
-def mechanics_from_releases(seat: list, pole: list, stroke_m: float,
-                            k_gas_prior: float) -> dict[str, float]:
-    """Preload, gas-force factor and spring rate from the release forces (see the docstring)."""
+def mechanics_from_releases(seat: list, pole: list, stroke_m: float, k_gas_prior: float,
+                            fit_gas: bool = True) -> dict[str, float]:
+    """Preload, gas-force factor (when ``fit_gas``) and spring rate from the release forces
+    (see the module docstring)."""
     out: dict[str, float] = {}
     if len(seat) >= 3:
         p, f = np.array(seat).T
         k_gas = k_gas_prior
-        if np.ptp(p) > 1.0:
+        if fit_gas and np.ptp(p) > 1.0:
             k_gas, pre = np.polyfit(p, f, 1)
             if not k_gas > 0:
                 k_gas = k_gas_prior
@@ -460,12 +462,16 @@ def initialise(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequence[
     notes += choose_magnetics(space, setups, masks, val_setups or setups, val_masks or masks,
                               sigma_i_A, sigma_x_m)
     seat, pole = release_forces(setups, masks, space.values, space, stroke, sigma_x_m, t_ref)
-    mech = mechanics_from_releases(seat, pole, stroke, space.values["mechanics.k_gas_N_per_bar"])
-    for name, v in mech.items():
-        spec = space.specs[name]
-        if name in free and spec.lo <= v <= spec.hi:
-            space.values[name] = v
+    mech = mechanics_from_releases(seat, pole, stroke, space.values["mechanics.k_gas_N_per_bar"],
+                                   "mechanics.k_gas_N_per_bar" in free)
+    mech = {n: v for n, v in mech.items()
+            if n in free and space.specs[n].lo <= v <= space.specs[n].hi}
     if mech:
-        notes.append("mechanics from the forces at the release instants: "
-                     + ", ".join(f"{n.split('.')[-1]} {v:.4g}" for n, v in mech.items()))
+        # a heuristic (the force a sample after the release): kept only where it fits better
+        obj = Objective(space, setups, Weights(sigma_i_A, sigma_x_m), True, masks)
+        old, new = obj.residuals([space.values, space.values | mech])
+        if new.sse < old.sse:
+            space.values.update(mech)
+            notes.append("mechanics from the forces at the release instants: "
+                         + ", ".join(f"{n.split('.')[-1]} {v:.4g}" for n, v in mech.items()))
     return notes
