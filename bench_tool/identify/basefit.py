@@ -6,7 +6,8 @@ the psi-i points at the two stops, i.e. with the recorded lift):
 1. **mechanics**: only the mechanical parameters free, from the data's start
    and from the starts of :data:`MECHANICS_STARTS` (mass, spring and damping
    scaled: the bounce pattern has local minima in them); the best SSE wins;
-2. **all**: every free parameter from the best mechanics fit.
+2. **all**: every free parameter from the best mechanics fit, and (a control)
+   straight from the start values; the lower SSE wins.
 
 A parameter that ends on its box (:func:`on_bounds`) gets a box
 :data:`WIDEN_FACTOR` times wider on that side and the stage "all" is run
@@ -126,8 +127,14 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
         start = dict(best.values)
     result = fit(train, names, start=start, max_iter=max_iter, progress=progress,
                  label="fit: paper's model, all parameters")
-    if best is not None and best.sse < result.sse and set(best.names) == set(names):
-        result = best
+    if best is not None:
+        # also straight from the data's start values: the mechanics stage, with the
+        # magnetics still at their start, can lead into a basin of its own
+        direct = fit(train, names, start=dict(space.values), max_iter=max_iter,
+                     progress=progress, label="fit: paper's model, all from the start values")
+        if direct.sse < result.sse:
+            result = direct
+            notes.append("the base fit straight from the start values beat the staged one")
     hit = on_bounds(space, result)
     for _ in range(MAX_WIDENINGS):
         grown = [n for n, side in hit.items() if widen(space, n, side, PHYSICAL_LIMITS)]

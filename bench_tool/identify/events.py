@@ -112,25 +112,26 @@ def _uniform_index(t: np.ndarray) -> tuple[float, np.ndarray] | None:
     return rate, k.astype(np.int64)
 
 
-#: A step of the recorded voltage between two samples larger than this fraction of the
-#: supply is a switching edge: the interval keeps its left value (the edge lies at the
-#: first sample in the new state); elsewhere the interval gets the mean of its two ends
-#: (the trapezoid rule for the flux integral).
-EDGE_FRACTION = 0.25
-
-
-def interval_voltage(t: np.ndarray, u: np.ndarray, u_supply_V: float) -> tuple[np.ndarray, np.ndarray]:
+def interval_voltage(t: np.ndarray, u: np.ndarray,
+                     edge_times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(interval start times from 0 [s], voltage on each interval [V]) of a recorded coil voltage.
 
-    Only samples at t >= 0 count; the first interval starts at 0 (the switch-on edge).
+    An interval that ends on a switching edge (``edge_times_s``: the edge lies at
+    the first sample in the new state) keeps its left value; every other interval
+    gets the mean of its two ends (the trapezoid rule for the flux integral: the
+    sense stage's voltage follows the decaying current by several volts a sample).
+    Only samples at t >= 0 count; the first interval starts at 0.
     """
     keep = t >= 0
     t, u = t[keep], u[keep]
     if t.size < 2:
         return np.zeros(1), u[:1].copy() if u.size else np.zeros(1)
-    step = np.diff(u)
-    mean = 0.5 * (u[:-1] + u[1:])
-    uv = np.where(np.abs(step) < EDGE_FRACTION * max(abs(u_supply_V), 1.0), mean, u[:-1])
+    ends = t[1:]
+    at_edge = np.zeros(ends.size, bool)
+    if len(edge_times_s):
+        k = np.searchsorted(ends, np.asarray(edge_times_s, float) - 1e-12)
+        at_edge[k[k < ends.size]] = True
+    uv = np.where(at_edge, u[:-1], 0.5 * (u[:-1] + u[1:]))
     ts = t[:-1].copy()
     ts[0] = 0.0
     return ts, uv
@@ -258,7 +259,8 @@ def setup_event(ev: MeasuredEvent, source: str = "", t_ref_C: float = 20.0) -> E
     if ev.lift_m is not None and np.isfinite(ev.lift_m).any():
         lift = np.asarray(ev.lift_m, dtype=float)
     return EventSetup(
-        drive_voltage=interval_voltage(t, np.asarray(ev.u_coil_V, dtype=float), u_sup),
+        drive_voltage=interval_voltage(t, np.asarray(ev.u_coil_V, dtype=float),
+                                       pattern.edges(bool(sense))[0][1:]),
         number=ev.event, source=source, t_s=t, i_A=np.asarray(ev.i_coil_A, dtype=float),
         lift_m=lift, u_coil_V=np.asarray(ev.u_coil_V, dtype=float), op=op, pattern=pattern,
         sense_stage=bool(sense), sim_rate_hz=float(sim_rate), index=index, switch_off=switch_off,
