@@ -428,6 +428,28 @@ def widen_boxes(space: ModelSpace) -> None:
                                                 hi=max(hi, spec.prior))
 
 
+def _kept_if_better(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequence[np.ndarray],
+                    sigma_i_A: float, sigma_x_m: float, step) -> list[str]:
+    """Apply ``step`` (a start-value heuristic that changes a copy of ``space`` and returns
+    notes) only where it fits the training events better than the values before it.
+
+    The static psi-i fit takes all the flux for gap flux: with leakage, hysteresis or a
+    series resistance that the start's resistance does not know, it moves the magnetic
+    circuit away from a start that was already close, and the dynamic fit cannot return.
+    """
+    trial = space.copy()
+    notes = step(trial)
+    if not notes:
+        return []
+    weights = Weights(sigma_i_A, sigma_x_m)
+    old = Objective(space, setups, weights, True, masks).at()
+    new = Objective(trial, setups, weights, True, masks).at()
+    if not new.sse < old.sse:
+        return [notes[0] + "; not kept: the start values before it fit the training events better"]
+    space.__dict__.update(trial.__dict__)
+    return notes
+
+
 def initialise(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequence[np.ndarray],
                sigma_i_A: float, sigma_x_m: float,
                val_setups: Sequence[EventSetup] | None = None,
@@ -459,8 +481,8 @@ def initialise(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequence[
         space.specs["mechanics.stroke_m"] = dataclasses.replace(
             spec, lo=spec.prior * f_lo, hi=min(spec.prior * f_hi, 0.0199))
     stroke = space.values["mechanics.stroke_m"]
-    notes += choose_magnetics(space, setups, masks, val_setups or setups, val_masks or masks,
-                              sigma_i_A, sigma_x_m)
+    notes += _kept_if_better(space, setups, masks, sigma_i_A, sigma_x_m, lambda sp: choose_magnetics(
+        sp, setups, masks, val_setups or setups, val_masks or masks, sigma_i_A, sigma_x_m))
     seat, pole = release_forces(setups, masks, space.values, space, stroke, sigma_x_m, t_ref)
     mech = mechanics_from_releases(seat, pole, stroke, space.values["mechanics.k_gas_N_per_bar"],
                                    "mechanics.k_gas_N_per_bar" in free)
