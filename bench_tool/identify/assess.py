@@ -128,7 +128,7 @@ def assess(setups: Sequence[EventSetup], preds: Sequence[Prediction],
     ys, yh, lift_err = [], [], []
     events = []
     d_open, d_close, w_err, w_meas_all = [], [], [], []
-    for s, p, m in zip(setups, preds, masks):
+    for s, p, m in zip(setups, preds, masks, strict=False):
         ys.append(s.i_A[m])
         yh.append(p.i_A[m])
         ev = EventAssessment(s.label, nrmse(s.i_A[m], p.i_A[m]), rms(p.i_A[m] - s.i_A[m]), None,

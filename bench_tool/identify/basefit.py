@@ -116,7 +116,7 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
     start = dict(space.values)
     best: FitResult | None = None
     if mech and len(mech) < len(names):
-        for k, factors in enumerate(({},) + MECHANICS_STARTS):
+        for factors in ({},) + MECHANICS_STARTS:
             st = _scaled(space, start, factors)
             what = "data" if not factors else ", ".join(f"{n.split('.')[-1]} x{f:g}"
                                                         for n, f in factors.items())

@@ -141,7 +141,7 @@ def diagnose(setups: Sequence[EventSetup], residual: Residual, weights: Weights,
     masks = list(masks) if masks is not None else [np.ones(s.t_s.size, bool) for s in setups]
     preds = residual.predictions
     labels_c, labels_x, regs_c, regs_x = [], [], [], []
-    for s, p, m in zip(setups, preds, masks):
+    for s, p, m in zip(setups, preds, masks, strict=False):
         lab = phase_labels(s, p)
         reg = _regressors(s, p)
         labels_c.append(lab[m])
@@ -251,7 +251,7 @@ def compare_in_phase(setups: Sequence[EventSetup], before: Sequence[Prediction],
     masks = list(masks) if masks is not None else [np.ones(s.t_s.size, bool) for s in setups]
     k = PHASES.index(phase)
     eb_c, ea_c, eb_x, ea_x = [], [], [], []
-    for s, pb, pa, m in zip(setups, before, after, masks):
+    for s, pb, pa, m in zip(setups, before, after, masks, strict=False):
         sel = m & (phase_labels(s, pb) == k)
         eb_c.append(pb.i_A[sel] - s.i_A[sel])
         ea_c.append(pa.i_A[sel] - s.i_A[sel])

@@ -131,7 +131,7 @@ def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
                                                sample_rate_hz=key[2])
             else:
                 traces = simulate_batch(plist, ops, pats, effects=effects, sample_rate_hz=key[2])
-        for (k, e), tr in zip(members, traces):
+        for (k, e), tr in zip(members, traces, strict=False):
             s = setups[e]
             out[k][e] = Prediction(sample_trace(tr, s, tr.i_coil_A),
                                    sample_trace(tr, s, tr.lift_m), tr)

@@ -95,7 +95,7 @@ def _runs(on: np.ndarray) -> list[tuple[int, int]]:
     d = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
     starts = np.nonzero(d == 1)[0]
     ends = np.nonzero(d == -1)[0]
-    return list(zip(starts.tolist(), ends.tolist()))
+    return list(zip(starts.tolist(), ends.tolist(), strict=False))
 
 
 def _uniform_index(t: np.ndarray) -> tuple[float, np.ndarray] | None:

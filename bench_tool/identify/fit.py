@@ -53,7 +53,7 @@ class Residual:
     predictions: list[Prediction]
 
     def vector(self) -> np.ndarray:
-        parts = [p for pair in zip(self.current, self.lift) for p in pair]
+        parts = [p for pair in zip(self.current, self.lift, strict=False) for p in pair]
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def segments(self) -> list[np.ndarray]:
@@ -97,7 +97,7 @@ class Objective:
     def residual(self, preds: Sequence[Prediction]) -> Residual:
         cur, lift = [], []
         w = self.weights
-        for e, (s, p, m) in enumerate(zip(self.setups, preds, self.masks)):
+        for e, (s, p, m) in enumerate(zip(self.setups, preds, self.masks, strict=False)):
             cur.append((p.i_A[m] - s.i_A[m]) / w.sigma_i_A)
             if self.use_lift and s.lift_m is not None:
                 lm = m & s.lift_mask
@@ -201,7 +201,7 @@ def jacobian(objective: Objective, names: Sequence[str], values: Mapping[str, fl
     z0 = space.z_of(names, values)
     lo, hi = space.bounds(names)
     sets, steps = [], []
-    for j, name in enumerate(names):
+    for j, _name in enumerate(names):
         h = step if z0[j] + step <= hi[j] else -step
         z = z0.copy()
         z[j] += h
@@ -215,7 +215,7 @@ def jacobian(objective: Objective, names: Sequence[str], values: Mapping[str, fl
         base = res.pop()
     r0 = base.vector()
     J = np.empty((r0.size, len(names)))
-    for j, (r, h) in enumerate(zip(res, steps)):
+    for j, (r, h) in enumerate(zip(res, steps, strict=False)):
         J[:, j] = (r.vector() - r0) / h
     return J, base
 
@@ -276,7 +276,7 @@ def weak_directions(J: np.ndarray, names: Sequence[str], max_se: float = 1.0,
         se = math.inf if s <= 0 else 1.0 / s
         if se > max_se:
             v = vt[k]
-            out.append((se, {n: float(w) for n, w in zip(names, v) if w * w >= share}))
+            out.append((se, {n: float(w) for n, w in zip(names, v, strict=False) if w * w >= share}))
     return out
 
 

@@ -80,7 +80,7 @@ def supply_runs(s: EventSetup) -> list[tuple[int, int]]:
     t = s.t_s
     edges, states = s.pattern.edges(s.sense_stage)
     out = []
-    for k, (t0, st) in enumerate(zip(edges, states)):
+    for k, (t0, st) in enumerate(zip(edges, states, strict=False)):
         if st != 1:
             continue
         t1 = edges[k + 1] if k + 1 < edges.size else math.inf
@@ -142,7 +142,7 @@ def r20_from_data(setups: Sequence[EventSetup], masks: Sequence[np.ndarray],
     """Coil resistance at ``t_ref_C`` [ohm] (median over events), or None: from the settled
     u/i where the current settles, else from the flux balance of the event."""
     r20 = []
-    for s, m in zip(setups, masks):
+    for s, m in zip(setups, masks, strict=False):
         r = settled_resistance(s, m)
         if r is None and m.all():
             r = flux_balance_resistance(s)
@@ -157,7 +157,7 @@ def r20_from_data(setups: Sequence[EventSetup], masks: Sequence[np.ndarray],
 def stroke_from_lift(setups: Sequence[EventSetup], masks: Sequence[np.ndarray]) -> float | None:
     """Median lift on the upper-stop plateaus [m] (samples above 97 % of the 99th percentile)."""
     vals = []
-    for s, m in zip(setups, masks):
+    for s, m in zip(setups, masks, strict=False):
         if not s.has_lift:
             continue
         x = s.lift_m[s.lift_mask & m]
@@ -205,7 +205,7 @@ def psi_points(setups: Sequence[EventSetup], masks: Sequence[np.ndarray], r20_oh
                per_event: int = 60) -> PsiPoints | None:
     """psi-i points at the closed and the open stop (see the module docstring)."""
     psis, cur, xs, opn = [], [], [], []
-    for s, m in zip(setups, masks):
+    for s, m in zip(setups, masks, strict=False):
         r = r20_ohm * (COPPER_T0_C + s.op.coil_temp_C) / (COPPER_T0_C + t_ref_C)
         psi = flux_linkage(s, r)
         runs = supply_runs(s)
@@ -282,7 +282,7 @@ def fit_static_magnetics(space: ModelSpace, pts: PsiPoints, sigma_i_A: float,
             vals0[name] = float(np.clip(vals0[name] * f, spec.lo, spec.hi))
         z0 = np.clip(space.z_of(names, vals0), lo + 1e-6, hi - 1e-6)
 
-        def res(z: np.ndarray) -> np.ndarray:
+        def res(z: np.ndarray, vals0: dict = vals0) -> np.ndarray:
             v = space.values_from_z(names, z) | {k: vals0[k] for k in vals0 if k not in names}
             return (static_current(space, v, pts) - pts.i_A) / sigma_i_A
 
@@ -365,7 +365,7 @@ def release_forces(setups: Sequence[EventSetup], masks: Sequence[np.ndarray], va
     r20 = values["coil.r20_ohm"]
     seat, pole = [], []
     tol = 3 * sigma_x_m + 0.02 * stroke_m
-    for s, m in zip(setups, masks):
+    for s, m in zip(setups, masks, strict=False):
         if not s.has_lift:
             continue
         r = r20 * (COPPER_T0_C + s.op.coil_temp_C) / (COPPER_T0_C + t_ref_C)

@@ -554,7 +554,7 @@ def _tabulate(body: list[str], header_line: int) -> _Table:
         if len(row) != ncol:
             n_rows, structure = r, _malformed(row, ncol, data_lines[r])
             break
-    columns = list(zip(*data[:n_rows])) if n_rows else [() for _ in range(ncol)]
+    columns = list(zip(*data[:n_rows], strict=False)) if n_rows else [() for _ in range(ncol)]
     n_data_lines = len(data) + (broken is not None)
     return _Table(header, row_lines[0], columns, n_rows, n_data_lines, data_lines.__getitem__, structure)
 
@@ -631,7 +631,7 @@ def _convert(cells: Sequence[str], integer: bool, allow_empty: bool):
             empty = np.array([not c.strip(" \t") for c in cells], dtype=bool)
             if empty.any():
                 try:
-                    values = np.array([parse("0" if e else c) for c, e in zip(cells, empty.tolist())], dtype=dtype)
+                    values = np.array([parse("0" if e else c) for c, e in zip(cells, empty.tolist(), strict=False)], dtype=dtype)
                 except (ValueError, OverflowError):
                     values = None
             else:
@@ -665,7 +665,7 @@ def _check_cells(table: _Table, names: list[str]):
     problems: list[tuple[int, int, str, str]] = []  # (row, header position, column, reason)
     parsed: dict[str, np.ndarray] = {}
     empties: dict[str, np.ndarray | None] = {}
-    for pos, (name, cells) in enumerate(zip(names, table.columns)):
+    for pos, (name, cells) in enumerate(zip(names, table.columns, strict=False)):
         empty = None
         if name in KNOWN_COLUMNS:
             integer = name in ("event", "drive", "cylinder")
@@ -753,7 +753,7 @@ def _build_events(parsed: dict[str, np.ndarray], empties: dict, names: list[str]
     extras = [n for n in names if n not in KNOWN_COLUMNS]
     channels = [n for n in _OPTIONAL_FLOAT_COLUMNS + ("drive",) if n in parsed]
     events = []
-    for a, b in zip(bounds[:-1], bounds[1:]):
+    for a, b in zip(bounds[:-1], bounds[1:], strict=False):
         cylinder = None
         if "cylinder" in parsed:
             values = parsed["cylinder"][a:b]
@@ -978,7 +978,7 @@ def write_measurement(
                 writer = csv.writer(out, lineterminator="\n")
                 writer.writerow(header)
                 for ev in events:
-                    writer.writerows(zip(*_event_cells(ev, header)))
+                    writer.writerows(zip(*_event_cells(ev, header), strict=False))
         # mkstemp makes the file private (0600); a recording should be as
         # readable as any file the user writes, or keep the mode it had.
         os.chmod(tmp_name, path.stat().st_mode & 0o777 if path.exists() else 0o644)

@@ -133,7 +133,7 @@ def diebold_mariano(loss_a: Sequence[np.ndarray], loss_b: Sequence[np.ndarray]) 
     """
     d_all, var_terms = [], 0.0
     n_total = 0
-    for a, b in zip(loss_a, loss_b):
+    for a, b in zip(loss_a, loss_b, strict=False):
         d = np.asarray(a, float) - np.asarray(b, float)
         d = d[np.isfinite(d)]
         if d.size < 3:

@@ -328,7 +328,7 @@ class ModelSpace:
 
     def values_from_z(self, names: Iterable[str], z: np.ndarray) -> dict[str, float]:
         out = dict(self.values)
-        for n, zi in zip(names, z):
+        for n, zi in zip(names, z, strict=False):
             out[n] = self.specs[n].from_z(float(zi))
         return out
 
@@ -336,7 +336,7 @@ class ModelSpace:
         pairs = [self.specs[n].z_bounds() for n in names]
         if not pairs:
             return np.zeros(0), np.zeros(0)
-        lo, hi = zip(*pairs)
+        lo, hi = zip(*pairs, strict=False)
         return np.array(lo), np.array(hi)
 
     # --- to the plant

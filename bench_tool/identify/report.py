@@ -243,7 +243,7 @@ def plot_residuals(result: IdentifyResult, state: ModelState, path: Path, title:
     rows = 2 if has_lift else 1
     fig, axes = plt.subplots(rows, len(setups), figsize=(4.5 * len(setups), 2.8 * rows),
                              squeeze=False, sharex="col")
-    for k, (s, p, m) in enumerate(zip(setups, preds, masks)):
+    for k, (s, p, m) in enumerate(zip(setups, preds, masks, strict=False)):
         lab = phase_labels(s, p)
         t = s.t_s * 1e3
         ax = axes[0][k]

@@ -106,7 +106,7 @@ def draw_events(cfg: SynthConfig, rng: np.random.Generator) -> tuple[list[Operat
     ps = _lhs(rng, n, *P_RANGE_BAR)
     ts = _lhs(rng, n, *T_RANGE_C)
     ops = [OperatingPoint(round(float(u), 3), round(float(p), 3), round(float(t), 2))
-           for u, p, t in zip(us, ps, ts)]
+           for u, p, t in zip(us, ps, ts, strict=False)]
     pats = []
     for k in range(n):
         t_inj = _quantise(rng.uniform(*cfg.t_inj_range_s), rate)
@@ -143,7 +143,7 @@ def simulate_measurement(cfg: SynthConfig, out: str | Path,
     ops, pats = draw_events(cfg, rng)
     traces = simulate_batch(params, ops, pats, effects=effects, sample_rate_hz=cfg.sample_rate_hz)
     events, truth_events = [], []
-    for k, (op, pat, tr) in enumerate(zip(ops, pats, traces)):
+    for k, (op, pat, tr) in enumerate(zip(ops, pats, traces, strict=False)):
         n = tr.t_s.size
         i_meas = tr.i_coil_A + cfg.noise_current_A * rng.standard_normal(n)
         lift = tr.lift_m + cfg.noise_lift_m * rng.standard_normal(n) if cfg.lift else None
