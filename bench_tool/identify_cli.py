@@ -110,6 +110,11 @@ def add_identify_subcommands(subparsers) -> None:
                      help="channel map for MDF4 files, e.g. u_coil_V=CH1,i_coil_A=CH2[mA],lift_m=Lift "
                           "(units converted; default: channels named after the columns)")
     ide.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ide.add_argument("--drive", choices=("recorded", "pattern"), default="recorded",
+                     help="drive the model's coil with the recorded coil voltage (default) or "
+                          "its own power stage with the pattern read from the record")
+    ide.add_argument("--no-init", action="store_true",
+                     help="start from the model preset's values, not from the data")
     ide.set_defaults(handler=cmd_identify)
 
 
@@ -211,7 +216,8 @@ def cmd_identify(args: argparse.Namespace, console=None) -> int:
             channels = parse_channel_map(args.channels)
         opts = IdentifyOptions(preset=args.model, prior=prior, free=free, candidates=cands, channels=channels,
                                use_lift=not args.no_lift, max_iter=args.max_iter,
-                               max_effects=args.max_effects,
+                               max_effects=args.max_effects, drive=args.drive,
+                               from_data=not args.no_init,
                                progress=not args.no_progress and sys.stderr.isatty())
         from .identify.evaluate import Watchdog
         with Watchdog():

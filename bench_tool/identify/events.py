@@ -66,6 +66,9 @@ class EventSetup:
     temp_recorded: bool
     pressure_recorded: bool
     notes: tuple[str, ...] = field(default=())
+    #: the recorded coil voltage as the voltage-driven model sees it: interval
+    #: start times [s] from 0 and the voltage [V] on each interval
+    drive_voltage: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def has_lift(self) -> bool:
@@ -92,7 +95,7 @@ def _runs(on: np.ndarray) -> list[tuple[int, int]]:
     d = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
     starts = np.nonzero(d == 1)[0]
     ends = np.nonzero(d == -1)[0]
-    return list(zip(starts.tolist(), ends.tolist()))
+    return list(zip(starts.tolist(), ends.tolist(), strict=False))
 
 
 def _uniform_index(t: np.ndarray) -> tuple[float, np.ndarray] | None:
@@ -107,6 +110,31 @@ def _uniform_index(t: np.ndarray) -> tuple[float, np.ndarray] | None:
     if np.max(np.abs(k / rate - t)) > 1e-3 / rate:
         return None
     return rate, k.astype(np.int64)
+
+
+def interval_voltage(t: np.ndarray, u: np.ndarray,
+                     edge_times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(interval start times from 0 [s], voltage on each interval [V]) of a recorded coil voltage.
+
+    An interval that ends on a switching edge (``edge_times_s``: the edge lies at
+    the first sample in the new state) keeps its left value; every other interval
+    gets the mean of its two ends (the trapezoid rule for the flux integral: the
+    sense stage's voltage follows the decaying current by several volts a sample).
+    Only samples at t >= 0 count; the first interval starts at 0.
+    """
+    keep = t >= 0
+    t, u = t[keep], u[keep]
+    if t.size < 2:
+        return np.zeros(1), u[:1].copy() if u.size else np.zeros(1)
+    ends = t[1:]
+    at_edge = np.zeros(ends.size, bool)
+    if len(edge_times_s):
+        k = np.searchsorted(ends, np.asarray(edge_times_s, float) - 1e-12)
+        at_edge[k[k < ends.size]] = True
+    uv = np.where(at_edge, u[:-1], 0.5 * (u[:-1] + u[1:]))
+    ts = t[:-1].copy()
+    ts[0] = 0.0
+    return ts, uv
 
 
 def setup_event(ev: MeasuredEvent, source: str = "", t_ref_C: float = 20.0) -> EventSetup:
@@ -231,6 +259,8 @@ def setup_event(ev: MeasuredEvent, source: str = "", t_ref_C: float = 20.0) -> E
     if ev.lift_m is not None and np.isfinite(ev.lift_m).any():
         lift = np.asarray(ev.lift_m, dtype=float)
     return EventSetup(
+        drive_voltage=interval_voltage(t, np.asarray(ev.u_coil_V, dtype=float),
+                                       pattern.edges(bool(sense))[0][1:]),
         number=ev.event, source=source, t_s=t, i_A=np.asarray(ev.i_coil_A, dtype=float),
         lift_m=lift, u_coil_V=np.asarray(ev.u_coil_V, dtype=float), op=op, pattern=pattern,
         sense_stage=bool(sense), sim_rate_hz=float(sim_rate), index=index, switch_off=switch_off,

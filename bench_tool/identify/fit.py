@@ -53,7 +53,7 @@ class Residual:
     predictions: list[Prediction]
 
     def vector(self) -> np.ndarray:
-        parts = [p for pair in zip(self.current, self.lift) for p in pair]
+        parts = [p for pair in zip(self.current, self.lift, strict=False) for p in pair]
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def segments(self) -> list[np.ndarray]:
@@ -97,7 +97,7 @@ class Objective:
     def residual(self, preds: Sequence[Prediction]) -> Residual:
         cur, lift = [], []
         w = self.weights
-        for e, (s, p, m) in enumerate(zip(self.setups, preds, self.masks)):
+        for e, (s, p, m) in enumerate(zip(self.setups, preds, self.masks, strict=False)):
             cur.append((p.i_A[m] - s.i_A[m]) / w.sigma_i_A)
             if self.use_lift and s.lift_m is not None:
                 lm = m & s.lift_mask
@@ -215,7 +215,7 @@ def jacobian(objective: Objective, names: Sequence[str], values: Mapping[str, fl
         base = res.pop()
     r0 = base.vector()
     J = np.empty((r0.size, len(names)))
-    for j, (r, h) in enumerate(zip(res, steps)):
+    for j, (r, h) in enumerate(zip(res, steps, strict=False)):
         J[:, j] = (r.vector() - r0) / h
     return J, base
 
@@ -259,6 +259,25 @@ def identifiable(J: np.ndarray, names: Sequence[str], max_se: float = 0.05) -> t
         dropped[names[keep[worst]]] = float(se[worst])
         keep.pop(worst)
     return [names[k] for k in keep], dropped
+
+
+def weak_directions(J: np.ndarray, names: Sequence[str], max_se: float = 1.0,
+                    share: float = 0.2) -> list[tuple[float, dict[str, float]]]:
+    """Parameter combinations the data cannot fix: right singular vectors of the
+    noise-normalised Jacobian whose standard error (1 / singular value, natural units,
+    unit noise) exceeds ``max_se``, as (se, {name: weight}) with the names whose squared
+    weight is at least ``share``. An empty list: every combination is fixed to better
+    than ``max_se`` by noise alone."""
+    if J.size == 0:
+        return []
+    _, sv, vt = np.linalg.svd(J, full_matrices=False)
+    out = []
+    for k, s in enumerate(sv):
+        se = math.inf if s <= 0 else 1.0 / s
+        if se > max_se:
+            v = vt[k]
+            out.append((se, {n: float(w) for n, w in zip(names, v, strict=False) if w * w >= share}))
+    return out
 
 
 def fit(objective: Objective, names: Sequence[str], start: Mapping[str, float] | None = None,
