@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import zlib
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -152,7 +153,11 @@ def test_recorded_coil_voltage_leaves_no_residual_from_an_unknown_sense_stage(tm
     assert r.before.diagnosis.current_ratio < 1.2 and r.before.diagnosis.lift_ratio < 1.2
 
 
-def test_current_only_data_works_and_names_what_it_cannot_identify(tmp_path):
+def test_current_only_data_is_fitted_and_the_effect_found(tmp_path):
+    """Without the lift trace the loop still fits, finds the missing series resistance and
+    cuts the held-out error; it says that it judged on the current only. (With the recorded
+    coil voltage driving the model, the back-EMF carries the needle's motion: at 5 mA every
+    free parameter may be identified here; the next test is the one about naming.)"""
     path, _ = simulate_measurement(_config("coil_resistance", 1.0, seed=5, lift=False),
                                    tmp_path / "nolift.csv")
     r = _identify(path)
@@ -161,8 +166,24 @@ def test_current_only_data_works_and_names_what_it_cannot_identify(tmp_path):
     assert d["after"]["opening_time_error_s"] is None
     assert r.added_effects == ["coil_resistance"]
     assert d["after"]["current_nrmse"] < d["before"]["current_nrmse"] / 3
-    assert d["not_identified"] or d["poorly_identified"]
-    assert "mechanics.k_damping_Ns_per_m" in d["not_identified"]
+    assert any("current only" in n for n in d["notes"])
+
+
+def test_current_only_data_names_what_it_cannot_identify(tmp_path):
+    """Current only, at 15 mA: the damping's noise-only standard error is 14-20 % (seeds 5,
+    6), three times the 5 % limit, so it must be named; the resistance, the magnetic circuit,
+    the mass and the preload stay below 1 % and must be fitted, not named."""
+    cfg = replace(_config("none", 0.0, seed=5, lift=False), noise_current_A=3 * NOISE_I)
+    path, _ = simulate_measurement(cfg, tmp_path / "nolift15mA.csv")
+    r = identify([path], options=IdentifyOptions(free=FREE, progress=False, max_iter=30,
+                                                 max_effects=0))
+    d = r.to_dict()
+    named = set(d["not_identified"]) | set(d["poorly_identified"])
+    assert "mechanics.k_damping_Ns_per_m" in named, named
+    well_fixed = {"coil.r20_ohm", "magnetic.core.mu_r", "magnetic.g_residual_m",
+                  "mechanics.mass_kg", "mechanics.f_preload_N"}
+    assert not named & well_fixed, named
+    assert well_fixed <= set(r.after.fit.names)
     assert any("current only" in n for n in d["notes"])
 
 
