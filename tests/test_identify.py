@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import zlib
 from dataclasses import replace
 
@@ -22,7 +23,7 @@ import pytest
 from bench_tool.identify.candidates import CandidateOptions
 from bench_tool.identify.pipeline import IdentifyOptions, identify
 from bench_tool.identify.synth import SynthConfig, knee_curve, simulate_measurement
-from ecu_emulator.plant import EFFECTS
+from ecu_emulator.plant import EFFECTS, default_injector
 
 FREE = ("coil.r20_ohm", "magnetic.core.mu_r", "magnetic.g_residual_m", "mechanics.mass_kg",
         "mechanics.f_preload_N", "mechanics.k_damping_Ns_per_m", "mechanics.k_res_upper",
@@ -151,6 +152,11 @@ def test_recorded_coil_voltage_leaves_no_residual_from_an_unknown_sense_stage(tm
     assert r.added_effects == []
     assert not r.unexplained
     assert r.before.diagnosis.current_ratio < 1.2 and r.before.diagnosis.lift_ratio < 1.2
+    # the stage that drove the model while off is the data's, said in the notes
+    said = [re.search(r"sense stage: ([0-9.]+) V through ([0-9.]+) ohm", n) for n in r.notes]
+    u_sense, r_sense = next(map(float, m.groups()) for m in said if m)
+    assert u_sense == pytest.approx(3.0, rel=0.04)
+    assert r_sense == pytest.approx(default_injector().power_stage.r_sense_ohm, rel=0.02)
 
 
 def test_current_only_data_is_fitted_and_the_effect_found(tmp_path):

@@ -24,8 +24,8 @@ from bench_tool.identify.model import KNEE, make_space
 from bench_tool.identify.pipeline import (IdentifyOptions, initialise_space, poorly_identified,
                                           prepare, stop_reason_before_round, unexplained_reason)
 from bench_tool.identify.synth import SynthConfig, simulate_measurement
-from ecu_emulator.plant import (DrivePattern, OperatingPoint, default_injector, simulate_batch,
-                                simulate_batch_driven)
+from ecu_emulator.plant import (DrivePattern, OperatingPoint, default_injector, make_effect,
+                                simulate_batch, simulate_batch_driven)
 
 FOREIGN = {"coil.n_turns": 300.0, "mechanics.stroke_m": 0.15e-3, "mechanics.mass_kg": 3e-3,
            "power_stage.u_clamp_V": 40.0, "power_stage.u_sense_V": 10.0,
@@ -65,6 +65,69 @@ def test_voltage_driven_entry_rejects_bad_voltage_records():
                                                                np.array([12.0, 12.0]))])
     with pytest.raises(ValueError, match="one .* pair per operating point"):
         simulate_batch_driven(default_injector(), [op], pat, [])
+
+
+def test_sense_intervals_keep_the_driven_plant_exact_where_the_recorded_voltage_cannot():
+    """With hysteresis the sense stage feeds the current back within a few microseconds;
+    the 100 kHz recorded voltage cannot follow that, and the flux error it leaves persists
+    (the pure recorded drive misses by tens of mA at the end of the record). With the sense
+    intervals driven by the sense stage, the driven plant is the pattern plant again."""
+    from bench_tool.identify.events import interval_voltage
+
+    params = default_injector()
+    effects = (make_effect("hysteresis", 43.0),)
+    pat = DrivePattern(3.4e-3, t_record_after_off_s=3e-3)
+    op = OperatingPoint()
+    tr = simulate_batch(params, [op], pat, effects=effects)[0]
+    drive = tr.drive.astype(int)
+    ts, uv = interval_voltage(tr.t_s, tr.u_coil_V, tr.t_s[1:][np.diff(drive) != 0])
+    sense = drive[:ts.size] == 2
+    assert sense.any() and not sense.all()
+    exact = simulate_batch_driven(params, [op], pat, [(ts, uv)], effects=effects,
+                                  sense_intervals=[sense])[0]
+    recorded = simulate_batch_driven(params, [op], pat, [(ts, uv)], effects=effects)[0]
+    n = min(tr.i_coil_A.size, exact.i_coil_A.size, recorded.i_coil_A.size)
+    assert np.max(np.abs(exact.i_coil_A[:n] - tr.i_coil_A[:n])) < 1e-6
+    assert np.max(np.abs(recorded.i_coil_A[:n] - tr.i_coil_A[:n])) > 0.02
+    with pytest.raises(ValueError, match="one entry per recorded interval"):
+        simulate_batch_driven(params, [op], pat, [(ts, uv)], sense_intervals=[sense[:-1]])
+
+
+@pytest.mark.parametrize("seed", [4, 7])
+def test_off_stage_is_read_from_the_independent_truths_data(seed):
+    """The truth injector's sense stage (a source behind a resistor, 2-12 V and 20-300 ohm,
+    Zener-clamped) comes back from its noisy record (5 mA, 50 mV): the resistor within 2 %
+    and the source within 4 % (over 20 noise draws of seed 7's first event: sd 0.4 % and 1 %),
+    the clamp where the record shows it clearly (held 10 scatters above the stage's line), none
+    where the truth never clamped; no stage is claimed without one."""
+    from bench_tool.identify.events import setup_event
+
+    for sense_stage in (True, False):
+        inj = truth_injector.draw_injector(seed, sense_stage=sense_stage).injector
+        specs = truth_injector.draw_events(inj, 3, seed)
+        traces = truth_injector.simulate_events(inj, specs)
+        m = truth_injector.to_measurement(inj, traces, seed, noise_u_V=0.05)
+        setups = [setup_event(e, "truth") for e in m.events]
+        if not sense_stage:
+            assert all(s.off_stage is None for s in setups)
+            continue
+        ps = inj.power_stage
+        for s, tr in zip(setups, traces, strict=True):
+            st = s.off_stage
+            assert st is not None
+            assert st.u_sense_V == pytest.approx(ps.u_sense_V, rel=0.04)
+            assert st.r_sense_ohm == pytest.approx(ps.r_sense_ohm, rel=0.02)
+            # how far the clamp holds the voltage above the stage's line, in the fit's scatter
+            off = (tr.drive != 1) & (tr.t_s >= 0)
+            held = (tr.u_coil_V - (ps.u_sense_V - ps.r_sense_ohm * tr.i_A))[off]
+            clear = held.max() / (ps.r_sense_ohm * truth_injector.files.NOISE_I_A)
+            if clear > 10:
+                assert st.u_clamp_V == pytest.approx(ps.u_clamp_V, abs=0.3)
+            elif held.max() < 1e-9:
+                assert st.u_clamp_V is None
+            elif st.u_clamp_V is not None:          # barely clamped: either way, but right
+                assert st.u_clamp_V == pytest.approx(ps.u_clamp_V, abs=0.3)
+            assert s.off_intervals is not None and s.off_intervals.any()
 
 
 def test_prepare_splits_events_and_estimates_the_noise(foreign_file):

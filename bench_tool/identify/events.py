@@ -20,6 +20,16 @@ paper's FPGA do; otherwise up to one sample late).
 A record that never switches off (a pull-in test) gets a main pulse a few
 simulation steps longer than the record. Missing operating-point columns are
 filled with stated assumptions (:attr:`EventSetup.notes`).
+
+The voltage-driven model takes the recorded coil voltage while the supply is
+connected, and, while it is off, either that voltage too (clamp, then open
+circuit) or, where the off state is a sense stage, the stage itself as the
+data show it (:func:`off_stage_from_data`: a source behind a resistor,
+clamped). The recorded voltage cannot stand in for a sense stage: its
+resistor feeds the current back within microseconds (a few us where
+hysteresis makes the coil's incremental inductance small), faster than a
+100 kHz record follows, and a flux error made there would persist (the coil's
+own resistance alone damps it 5-50x slower).
 """
 
 from __future__ import annotations
@@ -34,6 +44,74 @@ from .measurement import DRIVE_UNKNOWN, MeasuredEvent
 
 #: Simulation rate for records that are not on a uniform grid [Hz].
 DEFAULT_SIM_RATE_HZ = 100e3
+#: Off-state samples within this of the lowest voltage count as clamped [V].
+CLAMP_BAND_V = 0.5
+
+
+@dataclass(frozen=True)
+class OffStage:
+    """The power stage's off state as the data show it: the coil sees ``u_sense_V``
+    through ``r_sense_ohm``, never below ``-u_clamp_V`` (None: never clamped)."""
+
+    u_sense_V: float
+    r_sense_ohm: float
+    u_clamp_V: float | None
+
+    def as_changes(self, u_clamp_default_V: float) -> dict[str, float]:
+        """The power-stage parameter changes that make the model's off state this one."""
+        return {"power_stage.u_sense_V": self.u_sense_V, "power_stage.r_sense_ohm": self.r_sense_ohm,
+                "power_stage.u_clamp_V": self.u_clamp_V if self.u_clamp_V is not None
+                else u_clamp_default_V}
+
+    def describe(self) -> str:
+        clamp = f", clamped at -{self.u_clamp_V:.3g} V" if self.u_clamp_V is not None else ""
+        return (f"off state read from the data as a sense stage: {self.u_sense_V:.3g} V "
+                f"through {self.r_sense_ohm:.3g} ohm{clamp}")
+
+
+def off_stage_from_data(u_V: np.ndarray, i_A: np.ndarray) -> OffStage | None:
+    """The sense stage u = u_sense - r_sense i fitted to off-state samples (None if not one).
+
+    The stage is fitted as i against u (the recorded voltage is the less noisy of
+    the two) on the samples above the lowest voltage, then once more without the
+    samples more than four scatters off its line (a sample clamped for part of an
+    interval, a glitch: far from the others in u, each would tilt the line). The
+    samples at the lowest voltage are the clamp when they sit above the stage's
+    line by more than five times the fit's scatter (the clamp holds the voltage up
+    where the resistor would pull it further down). None when the off state is no
+    resistive source: too few samples, no spread in u, or a slope that is not a
+    resistor.
+    """
+    u, i = np.asarray(u_V, float), np.asarray(i_A, float)
+    if u.size < 10:
+        return None
+    u_min = float(u.min())
+    band = u < u_min + CLAMP_BAND_V
+    line = _sense_line(u[~band], i[~band])
+    if line is None:
+        return None
+    u_sense, r_sense, scatter_V = line
+    off_line = np.abs(u - (u_sense - r_sense * i)) > 4 * max(scatter_V, 1e-3)
+    line = _sense_line(u[~band & ~off_line], i[~band & ~off_line]) or line
+    u_sense, r_sense, scatter_V = line
+    above = u[band] - (u_sense - r_sense * i[band])
+    clamp = -u_min if (u_min < -2 * CLAMP_BAND_V
+                       and float(np.median(above)) > 5 * max(scatter_V, 1e-3) + 0.05) else None
+    return OffStage(u_sense, r_sense, clamp)
+
+
+def _sense_line(u: np.ndarray, i: np.ndarray) -> tuple[float, float, float] | None:
+    """(u_sense [V], r_sense [ohm], scatter [V]) of i = (u_sense - u) / r_sense, or None."""
+    if u.size < 10 or np.ptp(u) < 0.1:
+        return None
+    slope, icept = np.polyfit(u, i, 1)
+    if not slope < 0:
+        return None
+    r_sense, u_sense = -1.0 / slope, -icept / slope
+    if not (0.1 <= r_sense <= 1e5 and 0.0 <= u_sense <= 100.0):
+        return None
+    scatter_V = r_sense * float(np.std(i - (icept + slope * u)))
+    return float(u_sense), float(r_sense), scatter_V
 
 
 class EventError(ValueError):
@@ -69,6 +147,11 @@ class EventSetup:
     #: the recorded coil voltage as the voltage-driven model sees it: interval
     #: start times [s] from 0 and the voltage [V] on each interval
     drive_voltage: tuple[np.ndarray, np.ndarray] | None = None
+    #: the off state's sense stage read from the data (None: the recorded voltage drives it)
+    off_stage: OffStage | None = None
+    #: per interval of ``drive_voltage``: True where the supply is off (there
+    #: ``off_stage``, when known, drives the model instead of the recorded voltage)
+    off_intervals: np.ndarray | None = None
 
     @property
     def has_lift(self) -> bool:
@@ -258,9 +341,14 @@ def setup_event(ev: MeasuredEvent, source: str = "", t_ref_C: float = 20.0) -> E
     lift = None
     if ev.lift_m is not None and np.isfinite(ev.lift_m).any():
         lift = np.asarray(ev.lift_m, dtype=float)
+    u_coil = np.asarray(ev.u_coil_V, dtype=float)
+    off = after & ~on
+    off_stage = off_stage_from_data(u_coil[off], np.asarray(ev.i_coil_A, float)[off]) \
+        if sense else None
+    drive_voltage = interval_voltage(t, u_coil, pattern.edges(bool(sense))[0][1:])
     return EventSetup(
-        drive_voltage=interval_voltage(t, np.asarray(ev.u_coil_V, dtype=float),
-                                       pattern.edges(bool(sense))[0][1:]),
+        drive_voltage=drive_voltage, off_stage=off_stage,
+        off_intervals=off[after][:drive_voltage[0].size].copy(),
         number=ev.event, source=source, t_s=t, i_A=np.asarray(ev.i_coil_A, dtype=float),
         lift_m=lift, u_coil_V=np.asarray(ev.u_coil_V, dtype=float), op=op, pattern=pattern,
         sense_stage=bool(sense), sim_rate_hz=float(sim_rate), index=index, switch_off=switch_off,

@@ -31,7 +31,7 @@ from .assess import Assessment, _clean, assess
 from .candidates import (CandidateOptions, CandidateResult, accept, compare, rejudge,
                          scan_strength, test_candidate)
 from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, score_tests
-from .events import EventSetup, setup_event
+from .events import EventSetup, OffStage, setup_event
 from .basefit import fit_base
 from .initial import initialise
 from .fit import (FitResult, Objective, Progress, Weights, fit, identifiable, jacobian,
@@ -183,14 +183,30 @@ def load_setups(paths: Sequence[str | Path], t_ref_C: float,
     for path in paths:
         m: Measurement = read_measurement(path, channels)
         name = Path(path).name
-        for ev in m.events:
-            s = setup_event(ev, name, t_ref_C)
-            setups.append(s)
+        mine = [setup_event(ev, name, t_ref_C) for ev in m.events]
+        setups.extend(mine)
+        for s in mine:
             for note in s.notes:
                 line = f"{name}: {note}"
                 if line not in notes:
                     notes.append(line)
+        note = off_stage_note(mine)
+        if note:
+            notes.append(f"{name}: {note}")
     return setups, notes
+
+
+def off_stage_note(setups: Sequence[EventSetup]) -> str:
+    """What the events' off-state sense stage read from the data is (median over events)."""
+    stages = [s.off_stage for s in setups if s.off_stage is not None]
+    if not stages:
+        return ""
+    clamps = [st.u_clamp_V for st in stages if st.u_clamp_V is not None]
+    median = OffStage(float(np.median([st.u_sense_V for st in stages])),
+                      float(np.median([st.r_sense_ohm for st in stages])),
+                      float(np.median(clamps)) if clamps else None)
+    return f"{median.describe()} (median of {len(stages)} of {len(setups)} events; " \
+           "it drives the model while the supply is off)"
 
 
 def split(setups: list[EventSetup], every: int) -> tuple[list[int], list[int]]:

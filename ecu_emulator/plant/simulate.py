@@ -209,29 +209,42 @@ def simulate_batch_driven(params: InjectorParameters | Sequence[InjectorParamete
                           voltages: Sequence[tuple[np.ndarray, np.ndarray]],
                           effects: Iterable[Effect] = (), sample_rate_hz: float = SAMPLE_RATE_HZ,
                           dt_free_s: float = DT_FREE_S,
-                          dt_rest_s: float = DT_REST_S) -> list[Trace]:
+                          dt_rest_s: float = DT_REST_S,
+                          sense_intervals: Sequence[np.ndarray | None] | None = None) -> list[Trace]:
     """The voltage-driven mode: each event's coil sees a recorded terminal voltage.
 
     ``voltages[e] = (t_s, u_V)``: the voltage is ``u_V[j]`` from ``t_s[j]`` to
     ``t_s[j + 1]`` (``t_s[0]`` = 0, increasing), as the paper's flux observer
     integrates the measured coil voltage. The power stage's parameters play no
     part, except that a negative voltage drives no negative current (the clamp
-    diode blocks). The pattern only gives the record length and the switch-off
-    time (``Trace.t_off_s``). Results of :func:`simulate_batch` are unchanged
-    by this mode (it is a separate entry point of the same integrator).
+    diode blocks), and on the intervals where ``sense_intervals[e][j]`` is True:
+    there the power stage's sense stage drives the coil (``u_sense_V`` through
+    ``r_sense_ohm``, clamped at ``-u_clamp_V``; drive state 2), as in
+    :func:`simulate_batch`. The pattern only gives the record length and the
+    switch-off time (``Trace.t_off_s``). Results of :func:`simulate_batch` are
+    unchanged by this mode (it is a separate entry point of the same integrator).
     """
     plist, pats = _per_event(params, patterns, len(ops))
     if len(voltages) != len(ops):
         raise ValueError("voltages must be one (t_s, u_V) pair per operating point")
+    if sense_intervals is not None and len(sense_intervals) != len(ops):
+        raise ValueError("sense_intervals must be one mask (or None) per operating point")
     edges, volts = [], []
-    for t, u in voltages:
+    for e, (t, u) in enumerate(voltages):
         t = np.asarray(t, float)
         u = np.asarray(u, float)
         if t.ndim != 1 or t.shape != u.shape or t.size < 1 or t[0] != 0.0:
             raise ValueError("a recorded voltage needs equal-length 1-D t_s and u_V from t_s = 0")
         if np.any(np.diff(t) <= 0) or not np.all(np.isfinite(u)):
             raise ValueError("recorded voltage: t_s must increase and u_V be finite")
-        edges.append((t, np.full(t.size, k.RECORDED, dtype=np.int64)))
+        states = np.full(t.size, k.RECORDED, dtype=np.int64)
+        mask = None if sense_intervals is None else sense_intervals[e]
+        if mask is not None:
+            mask = np.asarray(mask, bool)
+            if mask.shape != t.shape:
+                raise ValueError("a sense-interval mask needs one entry per recorded interval")
+            states[mask] = 2
+        edges.append((t, states))
         volts.append(u)
     return _run_batch(plist, ops, pats, edges, volts, tuple(effects), sample_rate_hz, dt_free_s,
                       dt_rest_s)
