@@ -50,7 +50,8 @@ Reactions (the documented behaviour of this ECU):
   libraries are not loaded yet (scikit-learn for ``bayes``, about 1 s) is
   acknowledged ``accepted`` at once and switched between two engine cycles
   once they are, in the order received (the report's ``OptStrategy`` shows
-  when); entering the safe state drops a switch still waiting. A
+  when); a switch still waiting when the safe state begins is made once it
+  ends. A
   ``CMD_Strategy`` outside its value table is ``out_of_range`` and
   ``rejected_invalid`` as above. In safe state ``reinit``, ``set_mode`` and ``set_strategy`` are
   ``rejected_state``; ``none`` and ``clear_faults`` are always accepted.
@@ -592,8 +593,11 @@ class CanNode:
         return self._call(self.ecu.set_strategy, name, cylinder, stop)
 
     def _switch_waiting_strategies(self) -> None:
-        """Apply waiting strategy switches whose libraries are now loaded, in order."""
-        while self._strategy_queue and libraries_ready(self._strategy_queue[0][0]):
+        """Apply waiting strategy switches whose libraries are now loaded, in order;
+        none in the safe state (they were accepted before it: they are made once
+        it ends, as a bench that lost its heartbeat for a moment expects)."""
+        while (self._strategy_queue and not self.in_safe_state
+               and libraries_ready(self._strategy_queue[0][0])):
             name, cylinder, stop = self._strategy_queue.popleft()
             try:
                 self.ecu.set_strategy(name, cylinder, stop)
@@ -674,10 +678,6 @@ class CanNode:
                 self._call(self.ecu.set_manual_pattern, None, None)
             self.ecu.enter_safe_state(reason)
             self.in_safe_state = True
-            if self._strategy_queue:    # accepted before, refused in the safe state
-                log.warning("safe state: %d waiting strategy switch(es) dropped",
-                            len(self._strategy_queue))
-                self._strategy_queue.clear()
             self._manual = [False] * self.n_cylinders
             self.stats.safe_state_entries += 1
             log.warning("safe state (%s): table values only, manual overrides dropped", reason)

@@ -649,6 +649,39 @@ def test_commands_are_executed_and_acknowledged_at_once(rig):
     assert coil and str(coil[-1]["OptStrategy"]) == "nelder_mead"
 
 
+def test_a_strategy_waiting_for_its_libraries_is_acknowledged_at_once_and_switched_in_order(
+        rig, monkeypatch):
+    """A strategy whose libraries are still being imported (bayes: scikit-learn) is
+    acknowledged ``accepted`` at once and switched between two engine cycles once they
+    are, in the order the commands came; through a safe state (heartbeat lost) it
+    waits, and is made once the safe state ends."""
+    node, ecu, bench = rig
+    loaded = {"bayes": False}
+    monkeypatch.setattr("ecu_emulator.can_node.libraries_ready",
+                        lambda name: loaded.get(name, True))
+    node.advance(3)
+    bench.read()
+    bench.command("set_strategy", 31, strategy="bayes")
+    node.poll_once()
+    assert [str(st_["ST_CmdAckResult"]) for st_ in statuses(bench.read())] == ["accepted"]
+    node.advance(3)                       # commands >= 50 ms apart (else: flood)
+    bench.read()
+    bench.command("set_strategy", 32, target="cyl2", strategy="spsa")   # behind it
+    node.poll_once()
+    assert [str(st_["ST_CmdAckResult"]) for st_ in statuses(bench.read())] == ["accepted"]
+    run(node, bench, 5)
+    assert [c for c in ecu.calls if c[0] == "strategy"] == []
+    run(node, bench, 40, heartbeat_every=0)          # 800 ms without a heartbeat: safe
+    assert ecu.safe
+    loaded["bayes"] = True
+    run(node, bench, 3, heartbeat_every=0)
+    assert [c for c in ecu.calls if c[0] == "strategy"] == []     # not in the safe state
+    run(node, bench, 5, heartbeat_every=1)            # the bench is back
+    assert not ecu.safe
+    assert [c for c in ecu.calls if c[0] == "strategy"] == [
+        ("strategy", "bayes", None, None), ("strategy", "spsa", 2, None)]
+
+
 def test_coil_temp_frame_reports_the_ecus_strategy_or_mixed(rig):
     node, ecu, bench = rig
     node.advance(3)
