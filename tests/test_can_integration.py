@@ -461,7 +461,10 @@ def test_unknown_strategy_value_is_rejected_and_counted(in_process):
 
 def test_bench_tool_strategy_command_against_an_emulator_process(remote_emulator, capsys):
     from bench_tool.cli import main
-    args = ["--interface", "remote", "--channel", remote_emulator.url]
+    # the CLI's response time-out too: this test is not about it (see SLOW_ECU_TIMEOUT_S;
+    # its 1.5 s default failed once in a flake hunt, the process silent for 1.7 s)
+    args = ["--interface", "remote", "--channel", remote_emulator.url,
+            "--timeout", str(SLOW_ECU_TIMEOUT_S)]
     bus = remote_emulator.bus()
     client = BenchClient(bus, response_timeout_s=SLOW_ECU_TIMEOUT_S)
     try:
