@@ -321,15 +321,22 @@ class Ecu:
         """Reinitialise optimisers from the table now (reason BENCH_REQUEST):
         one cylinder (1-based) or all (None), one stop ("opening",
         "closing") or both (None)."""
-        if stop not in ("opening", "closing", None):
-            raise ValueError(f"stop must be 'opening', 'closing' or None (got {stop!r})")
-        idx = range(self.n_cylinders) if cylinder is None else [self._index(cylinder)]
-        if self._safe:
-            raise RuntimeError("reinitialisation refused in the safe state")
+        idx = self._commanded(cylinder, stop, "reinitialisation")
         for i in idx:
             self.controllers[i].reinit(ReinitReason.BENCH_REQUEST, stop)
             self.supervisor.request_reinit(i, "bench_request", t_s=self.t_s)
             self._pending.append(f"cyl{i + 1} reinit {stop or 'both'}: bench_request")
+
+    def _commanded(self, cylinder: int | None, stop: str | None, what: str) -> list[int]:
+        """The controller indices a bench command for ``cylinder`` (1-based, None =
+        all) and ``stop`` selects; ValueError for a bad stop or cylinder,
+        RuntimeError (``what`` refused) in the safe state."""
+        if stop not in ("opening", "closing", None):
+            raise ValueError(f"stop must be 'opening', 'closing' or None (got {stop!r})")
+        idx = list(range(self.n_cylinders)) if cylinder is None else [self._index(cylinder)]
+        if self._safe:
+            raise RuntimeError(f"{what} refused in the safe state")
+        return idx
 
     def set_strategy(self, strategy: str, cylinder: int | None = None,
                      stop: str | None = None) -> None:
@@ -341,11 +348,7 @@ class Ecu:
         (nothing changed) for an unknown name, cylinder or stop;
         RuntimeError in the safe state."""
         check_strategy(strategy)
-        if stop not in ("opening", "closing", None):
-            raise ValueError(f"stop must be 'opening', 'closing' or None (got {stop!r})")
-        idx = range(self.n_cylinders) if cylinder is None else [self._index(cylinder)]
-        if self._safe:
-            raise RuntimeError("strategy change refused in the safe state")
+        idx = self._commanded(cylinder, stop, "strategy change")
         for i in idx:
             self.controllers[i].set_strategy(strategy, stop)
             self.supervisor.request_reinit(i, "bench_request", t_s=self.t_s)
