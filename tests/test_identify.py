@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import zlib
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,7 +23,7 @@ import pytest
 from bench_tool.identify.candidates import CandidateOptions
 from bench_tool.identify.pipeline import IdentifyOptions, identify
 from bench_tool.identify.synth import SynthConfig, knee_curve, simulate_measurement
-from ecu_emulator.plant import EFFECTS
+from ecu_emulator.plant import EFFECTS, default_injector
 
 FREE = ("coil.r20_ohm", "magnetic.core.mu_r", "magnetic.g_residual_m", "mechanics.mass_kg",
         "mechanics.f_preload_N", "mechanics.k_damping_Ns_per_m", "mechanics.k_res_upper",
@@ -127,7 +129,9 @@ def test_effect_outside_the_library_is_not_claimed(tmp_path, case):
     kw = ({"truth_curves": {"plunger": knee_curve("plunger", 1200.0, 1.45, 6.0, "sharp knee")}}
           if case == "plunger_knee" else {"truth_changes": {"power_stage.u_sense_V": 3.0}})
     path, _ = simulate_measurement(_config("none", 0.0, seed=11), tmp_path / f"{case}.csv", **kw)
-    r = _identify(path)
+    # the sense stage is outside the model only where the model drives its own power stage
+    # (driven with the recorded coil voltage, the power stage plays no part: next test)
+    r = _identify(path, drive="pattern") if case == "sense_voltage" else _identify(path)
     assert r.unexplained                      # clear structure is left, and said so
     assert r.unexplained_reason
     if r.added_effects:
@@ -139,7 +143,27 @@ def test_effect_outside_the_library_is_not_claimed(tmp_path, case):
         assert r.after.val_residual.sse == r.before.val_residual.sse
 
 
-def test_current_only_data_works_and_names_what_it_cannot_identify(tmp_path):
+def test_recorded_coil_voltage_leaves_no_residual_from_an_unknown_sense_stage(tmp_path):
+    """The same 3 V sense stage, with the model driven by the recorded coil voltage (the
+    default, as the paper's observer): nothing is left to explain and nothing is added."""
+    path, _ = simulate_measurement(_config("none", 0.0, seed=11), tmp_path / "sense.csv",
+                                   truth_changes={"power_stage.u_sense_V": 3.0})
+    r = _identify(path)
+    assert r.added_effects == []
+    assert not r.unexplained
+    assert r.before.diagnosis.current_ratio < 1.2 and r.before.diagnosis.lift_ratio < 1.2
+    # the stage that drove the model while off is the data's, said in the notes
+    said = [re.search(r"sense stage: ([0-9.]+) V through ([0-9.]+) ohm", n) for n in r.notes]
+    u_sense, r_sense = next(map(float, m.groups()) for m in said if m)
+    assert u_sense == pytest.approx(3.0, rel=0.04)
+    assert r_sense == pytest.approx(default_injector().power_stage.r_sense_ohm, rel=0.02)
+
+
+def test_current_only_data_is_fitted_and_the_effect_found(tmp_path):
+    """Without the lift trace the loop still fits, finds the missing series resistance and
+    cuts the held-out error; it says that it judged on the current only. (With the recorded
+    coil voltage driving the model, the back-EMF carries the needle's motion: at 5 mA every
+    free parameter may be identified here; the next test is the one about naming.)"""
     path, _ = simulate_measurement(_config("coil_resistance", 1.0, seed=5, lift=False),
                                    tmp_path / "nolift.csv")
     r = _identify(path)
@@ -148,8 +172,24 @@ def test_current_only_data_works_and_names_what_it_cannot_identify(tmp_path):
     assert d["after"]["opening_time_error_s"] is None
     assert r.added_effects == ["coil_resistance"]
     assert d["after"]["current_nrmse"] < d["before"]["current_nrmse"] / 3
-    assert d["not_identified"] or d["poorly_identified"]
-    assert "mechanics.k_damping_Ns_per_m" in d["not_identified"]
+    assert any("current only" in n for n in d["notes"])
+
+
+def test_current_only_data_names_what_it_cannot_identify(tmp_path):
+    """Current only, at 15 mA: the damping's noise-only standard error is 14-20 % (seeds 5,
+    6), three times the 5 % limit, so it must be named; the resistance, the magnetic circuit,
+    the mass and the preload stay below 1 % and must be fitted, not named."""
+    cfg = replace(_config("none", 0.0, seed=5, lift=False), noise_current_A=3 * NOISE_I)
+    path, _ = simulate_measurement(cfg, tmp_path / "nolift15mA.csv")
+    r = identify([path], options=IdentifyOptions(free=FREE, progress=False, max_iter=30,
+                                                 max_effects=0))
+    d = r.to_dict()
+    named = set(d["not_identified"]) | set(d["poorly_identified"])
+    assert "mechanics.k_damping_Ns_per_m" in named, named
+    well_fixed = {"coil.r20_ohm", "magnetic.core.mu_r", "magnetic.g_residual_m",
+                  "mechanics.mass_kg", "mechanics.f_preload_N"}
+    assert not named & well_fixed, named
+    assert well_fixed <= set(r.after.fit.names)
     assert any("current only" in n for n in d["notes"])
 
 
