@@ -30,6 +30,11 @@ EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 
 
+#: ``identify.model.DRIVES``, written out so that building the parser imports no
+#: plant (tests/test_identify_cli.py checks that the two agree)
+DRIVE_CHOICES = ("recorded", "sense-stage", "pattern")
+
+
 def _finite_float(text: str) -> float:
     try:
         value = float(text)
@@ -110,9 +115,12 @@ def add_identify_subcommands(subparsers) -> None:
                      help="channel map for MDF4 files, e.g. u_coil_V=CH1,i_coil_A=CH2[mA],lift_m=Lift "
                           "(units converted; default: channels named after the columns)")
     ide.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ide.add_argument("--drive", choices=("recorded", "pattern"), default="recorded",
-                     help="drive the model's coil with the recorded coil voltage (default) or "
-                          "its own power stage with the pattern read from the record")
+    ide.add_argument("--drive", choices=DRIVE_CHOICES, default="recorded",
+                     help="drive the model's coil with the recorded coil voltage (default); with "
+                          "it while on and the sense stage read from the data while off "
+                          "(sense-stage: where hysteresis makes the stage's feedback faster than "
+                          "the sample rate); or its own power stage with the pattern read from "
+                          "the record")
     ide.add_argument("--no-init", action="store_true",
                      help="start from the model preset's values, not from the data")
     ide.set_defaults(handler=cmd_identify)

@@ -24,6 +24,12 @@ def recording(tmp_path_factory):
     return path
 
 
+def test_drive_choices_are_the_models():
+    from bench_tool.identify.model import DRIVES
+    from bench_tool.identify_cli import DRIVE_CHOICES
+    assert DRIVE_CHOICES == DRIVES
+
+
 def test_list_effects(capsys):
     assert main(["identify", "--list-effects"]) == 0
     out = capsys.readouterr().out.strip().splitlines()

@@ -120,17 +120,18 @@ def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
             s = setups[e]
             if params.power_stage.sense_stage != s.sense_stage:
                 params = params.with_changes(**{"power_stage.sense_stage": s.sense_stage})
-            if space.drive == "recorded" and s.off_stage is not None:
+            if space.drive == "sense-stage" and s.off_stage is not None:
                 params = params.with_changes(**s.off_stage.as_changes(params.power_stage.u_clamp_V))
             plist.append(params)
             ops.append(s.op)
             pats.append(s.pattern)
         effects = built[members[0][0]][1]
         with _watched(f"{len(plist)} events, effects {[e.name for e in effects] or 'none'}"):
-            if space.drive == "recorded":
+            if space.voltage_driven:
                 volts = [setups[e].drive_voltage for _, e in members]
-                sense = [setups[e].off_intervals if setups[e].off_stage is not None else None
-                         for _, e in members]
+                sense = [setups[e].off_intervals
+                         if space.drive == "sense-stage" and setups[e].off_stage is not None
+                         else None for _, e in members]
                 traces = simulate_batch_driven(plist, ops, pats, volts, effects=effects,
                                                sample_rate_hz=key[2], sense_intervals=sense)
             else:

@@ -248,6 +248,15 @@ PRESETS = ("injector", "msl-solenoid")
 # --------------------------------------------------------------------------- the space
 
 
+#: How the model's coil is driven (``--drive``). ``recorded``: with the recorded
+#: terminal voltage throughout (the power stage plays no part); ``sense-stage``:
+#: with it while the supply is on, and while it is off with the sense stage as the
+#: data show it (:func:`.events.off_stage_from_data`; the recorded voltage where
+#: the off state is no sense stage); ``pattern``: the modelled power stage with the
+#: drive pattern read from the record.
+DRIVES = ("recorded", "sense-stage", "pattern")
+
+
 @dataclass
 class ModelSpace:
     """All model parameters: specs by name, current values, the free set.
@@ -263,14 +272,17 @@ class ModelSpace:
     free: tuple[str, ...]
     preset: str = "injector"
     notes: list[str] = field(default_factory=list)
-    #: ``recorded``: the coil is driven with the recorded terminal voltage (the
-    #: power stage plays no part); ``pattern``: the modelled power stage is
-    #: driven with the drive pattern read from the record
+    #: one of :data:`DRIVES`
     drive: str = "recorded"
     #: ``paper``: core, casing and plunger each with its own B-H curve and area (the
     #: paper's Fig. 3); ``single``: one iron path, casing and plunger take the core's
     #: curve and area (what terminal data can tell apart)
     iron: str = "paper"
+
+    @property
+    def voltage_driven(self) -> bool:
+        """The coil sees the recorded terminal voltage (at least while the supply is on)."""
+        return self.drive in ("recorded", "sense-stage")
 
     def copy(self) -> "ModelSpace":
         return ModelSpace(self.base, dict(self.specs), dict(self.values), tuple(self.free),

@@ -38,7 +38,7 @@ from .fit import (FitResult, Objective, Progress, Weights, fit, identifiable, ja
                   weak_directions)
 from .measurement import Measurement, read_measurement
 from .metrics import noise_sigma
-from .model import ModelSpace, make_space
+from .model import DRIVES, ModelError, ModelSpace, make_space
 
 #: Held-out residual RMS within this factor of the noise: nothing left to explain.
 NOISE_RATIO = 1.1
@@ -64,8 +64,7 @@ class IdentifyOptions:
     max_se: float = MAX_SE
     holdout_every: int = 3
     channels: Mapping[str, object] | None = None  # MDF channel map (see identify.mdf)
-    #: ``recorded``: the model's coil sees the recorded coil voltage; ``pattern``: the
-    #: modelled power stage is driven with the pattern read from the record
+    #: how the model's coil is driven: one of :data:`.model.DRIVES`
     drive: str = "recorded"
     #: start values and boxes from the data (:mod:`.initial`); False: the preset's
     from_data: bool = True
@@ -206,7 +205,7 @@ def off_stage_note(setups: Sequence[EventSetup]) -> str:
                       float(np.median([st.r_sense_ohm for st in stages])),
                       float(np.median(clamps)) if clamps else None)
     return f"{median.describe()} (median of {len(stages)} of {len(setups)} events; " \
-           "it drives the model while the supply is off)"
+           "with --drive sense-stage it drives the model while the supply is off)"
 
 
 def split(setups: list[EventSetup], every: int) -> tuple[list[int], list[int]]:
@@ -331,9 +330,14 @@ def initialise_space(data: LoopData, opts: IdentifyOptions) -> tuple[ModelSpace,
     space = make_space(opts.preset, opts.prior, opts.free)
     space.drive = opts.drive
     notes = []
+    if opts.drive not in DRIVES:
+        raise ModelError(f"unknown drive {opts.drive!r}; known: {', '.join(DRIVES)}")
     if opts.drive == "recorded":
         notes.append("the model's coil is driven with the recorded coil voltage (the power "
                      "stage plays no part)")
+    elif opts.drive == "sense-stage":
+        notes.append("the model's coil is driven with the recorded coil voltage while the "
+                     "supply is on and by the sense stage read from the data while it is off")
     if opts.from_data:
         notes += initialise(space, data.train_setups, data.train_masks, data.weights.sigma_i_A,
                             data.weights.sigma_x_m, data.val_setups, data.val_masks)
