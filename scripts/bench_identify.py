@@ -92,12 +92,8 @@ def main(argv: list[str] | None = None) -> int:
             return closed_loop(ns.closed_loop[0], float(ns.closed_loop[1]), ns.events, ns.out,
                                quick=not ns.full_grid)
 
-    from bench_tool.identify.events import setup_event
     from bench_tool.identify.fit import Objective, Progress, fit
-    from bench_tool.identify.measurement import read_measurement
-    from bench_tool.identify.model import make_space
-    from bench_tool.identify.pipeline import (IdentifyOptions, estimate_weights, identify,
-                                              initialise_from_data)
+    from bench_tool.identify.pipeline import IdentifyOptions, identify, initialise_space, prepare
     from bench_tool.identify.synth import SynthConfig, simulate_measurement
     from ecu_emulator.plant import default_injector, simulate_event
 
@@ -106,12 +102,12 @@ def main(argv: list[str] | None = None) -> int:
         path = Path(tmp) / "bench.csv"
         cfg = SynthConfig(effect="eddy_current", strength=800.0, events=ns.events, seed=1)
         simulate_measurement(cfg, path)
-        setups = [setup_event(e, path.name) for e in read_measurement(path)]
+        # the loop's own start (from the data), then one fit of every event
+        data = prepare([path], [], IdentifyOptions(), 20.0)
+        space, _ = initialise_space(data, IdentifyOptions())
+        setups = data.train_setups + data.val_setups
         n_samples = sum(s.t_s.size for s in setups)
-        space = make_space()
-        weights = estimate_weights(setups)
-        initialise_from_data(space, setups)
-        obj = Objective(space, setups, weights)
+        obj = Objective(space, setups, data.weights)
         show = sys.stderr.isatty()
         t0 = time.perf_counter()
         with Progress(show) as progress:
