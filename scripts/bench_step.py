@@ -13,7 +13,11 @@ median over the repeats of each repeat's median. The CPU time of the whole step
 the steadier number; numba's waiting worker threads count in it.
 
     scripts/bench_step.py [--cycles 500] [--warmup 50] [--repeats 5] [--seed 0]
-                          [--threads N] [--out FILE.json]
+                          [--threads N] [--strategy NAME] [--out FILE.json]
+
+``--strategy`` steps the ECU with that search strategy in all eight
+optimisers (``Ecu(strategy=NAME)``; default the project's): what each
+strategy costs per engine cycle against the 40 ms a cycle lasts at 3000 rpm.
 
 Pin it to cores when other work runs, e.g. ``taskset -c 0,1
 .venv/bin/python scripts/bench_step.py``. Exit codes: 0 measured (whether
@@ -41,6 +45,7 @@ from rich.table import Table  # noqa: E402
 
 from ecu_emulator import ecu as ecu_module  # noqa: E402
 from ecu_emulator.ecu import Ecu  # noqa: E402
+from ecu_emulator.controller.strategies import DEFAULT_STRATEGY, STRATEGIES  # noqa: E402
 
 TARGET_MS_PER_CYLINDER_CYCLE = 0.6
 
@@ -64,7 +69,8 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
 
 
-def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
+def measure(cycles: int, warmup: int, repeats: int, seed: int,
+            strategy: str = DEFAULT_STRATEGY) -> dict:
     """Per-cycle wall times [ms] of step (total and plant) over all repeats."""
     timer = _PlantTimer(ecu_module.simulate_batch)
     ecu_module.simulate_batch = timer
@@ -72,7 +78,7 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
         total_ms, plant_ms, cpu_ms, repeat_medians = [], [], [], []
         for _ in range(repeats):
             first = len(total_ms)
-            ecu = Ecu(seed=seed)
+            ecu = Ecu(seed=seed, strategy=strategy)
             for _ in range(warmup):
                 ecu.step()
             for _ in range(cycles):
@@ -100,7 +106,9 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
     per_cyl["median_of_repeats"] = statistics.median(repeat_medians) / n_cyl
     per_cyl["repeat_medians"] = [m / n_cyl for m in repeat_medians]
     return {
-        "scenario": f"Ecu(seed={seed}) default: 3000 rpm, closed loop 2-D, noise and scatter",
+        "scenario": f"Ecu(seed={seed}, strategy={strategy!r}) default: 3000 rpm, closed loop "
+                    "2-D, noise and scatter",
+        "strategy": strategy,
         "n_cylinders": n_cyl, "cycles": cycles, "warmup": warmup, "repeats": repeats,
         "ms_per_cycle": stats(total_ms), "ms_per_cylinder_cycle": per_cyl,
         "plant_ms_per_cycle": stats(plant_ms), "controller_ms_per_cycle": stats(ctrl_ms),
@@ -115,7 +123,7 @@ def measure(cycles: int, warmup: int, repeats: int, seed: int) -> dict:
 
 
 def _print(res: dict) -> None:
-    t = Table(title=f"Ecu.step, {res['cycles']} cycles x {res['repeats']} after "
+    t = Table(title=f"Ecu.step ({res['strategy']}), {res['cycles']} cycles x {res['repeats']} after "
                     f"{res['warmup']} warm-up ({res['numba_threads']} numba threads, "
                     f"load {res['load_average_1min']:.1f} on {res['cpu_count']} CPUs)")
     for col in ("", "median [ms]", "p90 [ms]"):
@@ -143,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None,
                     help="numba threads for the plant (default: numba's, all cores)")
+    ap.add_argument("--strategy", choices=list(STRATEGIES), default=DEFAULT_STRATEGY,
+                    help=f"search strategy of every optimiser (default {DEFAULT_STRATEGY})")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     if args.cycles < 1 or args.warmup < 1 or args.repeats < 1:
@@ -154,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
         numba.set_num_threads(args.threads)
-    res = measure(args.cycles, args.warmup, args.repeats, args.seed)
+    res = measure(args.cycles, args.warmup, args.repeats, args.seed, args.strategy)
     res["command"] = " ".join(["scripts/bench_step.py", *(argv if argv is not None
                                                          else sys.argv[1:])])
     _print(res)

@@ -14,11 +14,13 @@ REPO = Path(__file__).resolve().parents[1]
 def test_bench_step_writes_its_table_and_json(tmp_path):
     out = tmp_path / "step.json"
     run = subprocess.run([sys.executable, str(REPO / "scripts" / "bench_step.py"), "--cycles", "3",
-                          "--warmup", "1", "--repeats", "1", "--threads", "1", "--out", str(out)],
+                          "--warmup", "1", "--repeats", "1", "--threads", "1", "--strategy", "nelder_mead",
+                          "--out", str(out)],
                          capture_output=True, text=True, timeout=600, cwd=REPO)
     assert run.returncode == 0, run.stderr
-    assert "per cylinder-cycle" in run.stdout
+    assert "per cylinder-cycle" in run.stdout and "(nelder_mead)" in run.stdout
     res = json.loads(out.read_text())
+    assert res["strategy"] == "nelder_mead" and "nelder_mead" in res["scenario"]
     assert res["n_cylinders"] == 4 and res["cycles"] == 3 and res["numba_threads"] == 1
     per_cycle = res["ms_per_cycle"]["median"]
     assert per_cycle > 0 and res["plant_ms_per_cycle"]["median"] < per_cycle
@@ -32,3 +34,21 @@ def test_bench_step_refuses_bad_counts():
     run = subprocess.run([sys.executable, str(REPO / "scripts" / "bench_step.py"), "--cycles", "0"],
                          capture_output=True, text=True, timeout=120, cwd=REPO)
     assert run.returncode == 2 and "must be >= 1" in run.stderr
+
+
+def test_bench_identify_speed_mode_runs_the_loop_it_times(tmp_path):
+    """scripts/bench_identify.py's default mode on 3 events (it had fallen behind the
+    pipeline's stages once: an import of a removed function, found only by hand)."""
+    import importlib.util
+
+    script = REPO / "scripts" / "bench_identify.py"
+    spec = importlib.util.spec_from_file_location("bench_identify_script", script)
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "speed.json"
+    assert bench.main(["--events", "3", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["events"] == 3 and d["free_parameters"] >= 10 and d["fit_nfev"] >= 1
+    assert d["fit_within_target"] is True
+    assert d["identify_added_effects"][:1] == ["eddy_current"]   # the recording's effect

@@ -187,22 +187,3 @@ def test_watchdog_ends_a_stuck_simulation_with_one_message():
     assert proc.stdout.split() == ["idle", "ok"]
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1 and "did not return within 1 s (12 events, effects none)" in err[0]
-
-
-def test_speed_benchmark_runs_the_loop_it_times(tmp_path):
-    """scripts/bench_identify.py's default mode on 3 events (it had fallen behind the
-    pipeline's stages once: an import of a removed function, found only by hand)."""
-    import importlib.util
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parent.parent / "scripts" / "bench_identify.py"
-    spec = importlib.util.spec_from_file_location("bench_identify_script", script)
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    out = tmp_path / "speed.json"
-    assert bench.main(["--events", "3", "--out", str(out)]) == 0
-    d = json.loads(out.read_text())
-    assert d["events"] == 3 and d["free_parameters"] >= 10 and d["fit_nfev"] >= 1
-    assert d["fit_within_target"] is True
-    assert d["identify_added_effects"][:1] == ["eddy_current"]   # the recording's effect
