@@ -467,15 +467,31 @@ def test_bench_tool_strategy_command_against_an_emulator_process(remote_emulator
             "--timeout", str(SLOW_ECU_TIMEOUT_S)]
     bus = remote_emulator.bus()
     client = BenchClient(bus, response_timeout_s=SLOW_ECU_TIMEOUT_S)
+
+    def cli(*words: str) -> int:
+        # One heartbeat on the bus at a time: two benches' alive counters interleaved are
+        # rejected by the ECU's counter check (each resynchronises it), and a CLI call that
+        # outlasts 500 ms beside this client then sends the ECU into its safe state (seen
+        # once in CI: set_strategy rejected_state). The CLI beats while it runs.
+        client.stop_heartbeat()
+        try:
+            return main([*words, *args])
+        finally:
+            client.start_heartbeat()
+
     try:
         client.set_operating_point(**OP)
-        assert main(["strategy", "bayes", "--cylinder", "3", "--stop", "opening", *args]) == 0
+        # the shared process may sit in its safe state after a gap between this module's tests
+        client.wait_for(lambda: client.status().state != "safe_state", WAIT_S)
+        assert cli("strategy", "bayes", "--cylinder", "3", "--stop", "opening") == 0
         assert "strategy bayes on cylinder 3, opening stop(s) acknowledged" in capsys.readouterr().out
         client.wait_for(lambda: client.status().strategy == "mixed", WAIT_S)
-        assert main(["strategy", "nelder_mead", *args]) == 0
+        assert cli("strategy", "nelder_mead") == 0
         client.wait_for(lambda: client.status().strategy == "nelder_mead", WAIT_S)
     finally:
-        assert main(["strategy", "dfp", *args]) == 0      # the process is shared
+        # the process is shared, but the bench fixture sets dfp before each of its tests:
+        # no assertion here that could hide the one above
+        cli("strategy", "dfp")
         client.close()
         bus.shutdown()
 
