@@ -114,14 +114,16 @@ def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
             jobs.setdefault(key, []).append((k, e))
     out: list[list[Prediction | None]] = [[None] * len(setups) for _ in value_sets]
     for key, members in jobs.items():
-        plist, ops, pats = [], [], []
+        plist, ops, pats, sense = [], [], [], []
         for k, e in members:
             params, _ = built[k]
             s = setups[e]
             if params.power_stage.sense_stage != s.sense_stage:
                 params = params.with_changes(**{"power_stage.sense_stage": s.sense_stage})
-            if space.drive == "sense-stage" and s.off_stage is not None:
-                params = params.with_changes(**s.off_stage.as_changes(params.power_stage.u_clamp_V))
+            stage = s.off_stage if space.drive == "sense-stage" else None
+            if stage is not None:
+                params = params.with_changes(**stage.as_changes(params.power_stage.u_clamp_V))
+            sense.append(s.off_intervals if stage is not None else None)
             plist.append(params)
             ops.append(s.op)
             pats.append(s.pattern)
@@ -129,9 +131,6 @@ def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
         with _watched(f"{len(plist)} events, effects {[e.name for e in effects] or 'none'}"):
             if space.voltage_driven:
                 volts = [setups[e].drive_voltage for _, e in members]
-                sense = [setups[e].off_intervals
-                         if space.drive == "sense-stage" and setups[e].off_stage is not None
-                         else None for _, e in members]
                 traces = simulate_batch_driven(plist, ops, pats, volts, effects=effects,
                                                sample_rate_hz=key[2], sense_intervals=sense)
             else:

@@ -342,14 +342,14 @@ def setup_event(ev: MeasuredEvent, source: str = "", t_ref_C: float = 20.0) -> E
     if ev.lift_m is not None and np.isfinite(ev.lift_m).any():
         lift = np.asarray(ev.lift_m, dtype=float)
     u_coil = np.asarray(ev.u_coil_V, dtype=float)
+    i_coil = np.asarray(ev.i_coil_A, dtype=float)
     off = after & ~on
-    off_stage = off_stage_from_data(u_coil[off], np.asarray(ev.i_coil_A, float)[off]) \
-        if sense else None
+    off_stage = off_stage_from_data(u_coil[off], i_coil[off]) if sense else None
     drive_voltage = interval_voltage(t, u_coil, pattern.edges(bool(sense))[0][1:])
     return EventSetup(
         drive_voltage=drive_voltage, off_stage=off_stage,
         off_intervals=off[after][:drive_voltage[0].size].copy(),
-        number=ev.event, source=source, t_s=t, i_A=np.asarray(ev.i_coil_A, dtype=float),
-        lift_m=lift, u_coil_V=np.asarray(ev.u_coil_V, dtype=float), op=op, pattern=pattern,
+        number=ev.event, source=source, t_s=t, i_A=i_coil,
+        lift_m=lift, u_coil_V=u_coil, op=op, pattern=pattern,
         sense_stage=bool(sense), sim_rate_hz=float(sim_rate), index=index, switch_off=switch_off,
         temp_recorded=temp_recorded, pressure_recorded=p_rec, notes=tuple(notes))
