@@ -246,12 +246,16 @@ def _cmd_demo(args: argparse.Namespace, console: Console) -> int:
     return code or plant_demo.run(Path(args.out_dir), console)
 
 
-def _run_client(bus: can.BusABC, args: argparse.Namespace, console: Console, work) -> int:
+def _run_client(bus: can.BusABC, args: argparse.Namespace, console: Console, work,
+                one_shot: bool = False) -> int:
     """Run ``work(client)`` with a BenchClient on ``bus``; bench errors become one message
-    and an exit code (3 no ECU, 1 rejected or failed, 2 bad input)."""
+    and an exit code (3 no ECU, 1 rejected or failed, 2 bad input). A ``one_shot``
+    command sends no heartbeat while another bench (a dashboard) keeps the ECU alive:
+    two benches' heartbeats interleaved are half rejected by the ECU's counter check."""
     from .client import BenchClient, BenchError, CommandRejected, NoEcuResponse
     try:
-        with BenchClient(bus, args.dbc, response_timeout_s=args.timeout) as client:
+        with BenchClient(bus, args.dbc, response_timeout_s=args.timeout,
+                         yield_heartbeat=one_shot) as client:
             if hasattr(bus, "on_reconnect"):   # a ReconnectingBus (see _open_bus)
                 bus.on_reconnect = lambda: client.resync("bus reconnected")
             return int(work(client) or 0)
@@ -269,13 +273,15 @@ def _run_client(bus: can.BusABC, args: argparse.Namespace, console: Console, wor
         return EXIT_USAGE
 
 
-def _with_client(args: argparse.Namespace, console: Console, work, reconnect: bool = False) -> int:
-    """Open the bus from python-can's arguments and run ``work(client)`` on it."""
+def _with_client(args: argparse.Namespace, console: Console, work, reconnect: bool = False,
+                 one_shot: bool = False) -> int:
+    """Open the bus from python-can's arguments and run ``work(client)`` on it
+    (``one_shot``: see :func:`_run_client`)."""
     bus = _open_bus(args, console, reconnect=reconnect)
     if bus is None:
         return EXIT_NO_ECU
     try:
-        return _run_client(bus, args, console, work)
+        return _run_client(bus, args, console, work, one_shot=one_shot)
     finally:
         bus.shutdown()
 
@@ -291,21 +297,21 @@ def _cmd_set(args: argparse.Namespace, console: Console) -> int:
         client.set_operating_point(**values)
         console.print("operating point acknowledged (ECU running): "
                       + ", ".join(f"{k}={v:g}" for k, v in values.items()))
-    return _with_client(args, console, work)
+    return _with_client(args, console, work, one_shot=True)
 
 
 def _cmd_reinit(args: argparse.Namespace, console: Console) -> int:
     def work(client):
         ack = client.request_reinit(args.cylinder, args.stop)
         console.print(f"reinitialisation acknowledged (seq {ack.seq_no}, {ack.latency_s * 1e3:.0f} ms)")
-    return _with_client(args, console, work)
+    return _with_client(args, console, work, one_shot=True)
 
 
 def _cmd_mode(args: argparse.Namespace, console: Console) -> int:
     def work(client):
         ack = client.set_mode(args.mode)
         console.print(f"mode {args.mode} acknowledged (seq {ack.seq_no})")
-    return _with_client(args, console, work)
+    return _with_client(args, console, work, one_shot=True)
 
 
 def _cmd_strategy(args: argparse.Namespace, console: Console) -> int:
@@ -314,7 +320,7 @@ def _cmd_strategy(args: argparse.Namespace, console: Console) -> int:
         where = "all cylinders" if args.cylinder is None else f"cylinder {args.cylinder}"
         console.print(f"strategy {args.strategy} on {where}, {args.stop or 'both'} stop(s) "
                       f"acknowledged (seq {ack.seq_no})")
-    return _with_client(args, console, work)
+    return _with_client(args, console, work, one_shot=True)
 
 
 def _cmd_pattern(args: argparse.Namespace, console: Console) -> int:
@@ -329,7 +335,7 @@ def _cmd_pattern(args: argparse.Namespace, console: Console) -> int:
         client.set_manual_pattern(args.cylinder, args.t_p_o, args.t_b_o, args.t_p_c, args.t_b_c)
         console.print("manual pattern accepted")
         return EXIT_OK
-    return _with_client(args, console, work)
+    return _with_client(args, console, work, one_shot=True)
 
 
 def _cmd_scenario(args: argparse.Namespace, console: Console) -> int:

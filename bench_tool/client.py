@@ -33,6 +33,19 @@ What it does on the bus (dbc/README.md):
   thread-based task catches up after a stall with a burst, which the ECU
   counts as a flood. This thread never sends two frames of one id closer than
   half their cycle time.
+- One bench at a time keeps the ECU alive. Two benches beating at once
+  interleave their alive counters, and the ECU's counter check rejects about
+  half of each one's heartbeats (every valid frame resynchronises it), so a
+  stall of either can reach the 500 ms heartbeat time-out. The client tells
+  another bench's ``BENCH_Heartbeat`` from the echo of its own (by the frame's
+  bytes, which carry our counter and bench time) and counts them in
+  :attr:`BenchClient.foreign_heartbeats`. With ``yield_heartbeat=True`` (the
+  CLI's one-shot commands) it listens for three cycles before its first beat
+  and sends none while another bench's comes at least every three cycles (it
+  takes over after such a silence, and once it beats it keeps beating, so two
+  yielding clients never both fall silent); its first command waits for that
+  decision. A long-running client keeps beating and says in :attr:`BenchClient.link_note`
+  (the dashboard's link line) and once in the log that another bench beats.
 - Commands (``BENCH_Command``) carry a new ``CMD_SeqNo`` and return when
   ``ECU_Status`` echoes it (``ST_CmdAckSeqNo``/``ST_CmdAckResult``); they are
   retried with the same ``SeqNo`` every ``ack_timeout_s`` and give up after
@@ -56,6 +69,7 @@ thread. One command at a time (others wait).
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
 import queue
@@ -93,6 +107,13 @@ _FLAG_PREFIX = "ST_F_"
 #: reconnection) and forgets its alive counters: the first valid frame after
 #: a gap is accepted (dbc/README.md). Longer than any cycle time of the DBC.
 ECU_GAP_S = 1.0
+#: Heartbeat cycles a yielding client listens for another bench before it
+#: beats itself, and the silence after which it takes over (3 x 100 ms: the
+#: ECU's heartbeat time-out is 500 ms).
+YIELD_LISTEN_CYCLES = 3.0
+#: How long [s] the dashboard's link line says that another bench beats
+#: after its last heartbeat was seen.
+OTHER_BENCH_NOTE_S = 10.0
 _TARGETS = {None: "all", 1: "cyl1", 2: "cyl2", 3: "cyl3", 4: "cyl4"}
 _STOPS = {None: "both", "both": "both", "opening": "opening", "closing": "closing"}
 
@@ -264,6 +285,9 @@ class BenchClient:
     :param bus: an open python-can bus (virtual, remote, socketcan, ...).
     :param dbc_path: explicit DBC path, else :func:`find_dbc`.
     :param heartbeat: start the heartbeat thread at once (see :meth:`start_heartbeat`).
+    :param yield_heartbeat: send no heartbeat while another bench's is on the
+        bus (for a short command beside a running dashboard; see the module
+        docstring). The operating-point frames are sent either way.
     :param response_timeout_s: how long a request waits for the ECU before
         :class:`NoEcuResponse` (also: no frame at all for this long while waiting);
         default three ``ECU_Status`` ``GenMsgTimeoutTime`` of the DBC (1.5 s).
@@ -274,9 +298,11 @@ class BenchClient:
     """
 
     def __init__(self, bus: can.BusABC, dbc_path: str | os.PathLike[str] | None = None, *,
-                 heartbeat: bool = True, response_timeout_s: float | None = None,
+                 heartbeat: bool = True, yield_heartbeat: bool = False,
+                 response_timeout_s: float | None = None,
                  ack_timeout_s: float | None = None, report_queue: int = 10_000):
         self.bus = bus
+        self.yield_heartbeat = yield_heartbeat
         self.contract = Contract(dbc_path, policy=BENCH_POLICY)
         status = self.contract.by_name["ECU_Status"]
         # Defaults from the DBC: a request may take three status timeouts, and
@@ -297,6 +323,15 @@ class BenchClient:
         c = self.contract
         self._tx_counter = {s.frame_id: 0 for s in c.by_id.values() if s.sender == "BENCH"}
         self._last_sent: dict[int, float] = {}
+        # (id, bytes) of our last frames: an interface that echoes our own
+        # frames (udp_multicast does) must not make us see a second bench.
+        self._sent_recent: collections.deque[tuple[int, bytes]] = collections.deque(maxlen=64)
+        self._echo_lock = threading.Lock()
+        self._heartbeat_id = c.by_name["BENCH_Heartbeat"].frame_id
+        #: BENCH_Heartbeat frames of another bench seen on the bus
+        self.foreign_heartbeats = 0
+        self._foreign_hb_at: float | None = None
+        self._foreign_hb_logged = False
         self._receiver = Receiver(c, "ECU")
         self.rx_errors: dict[str, int] = dict.fromkeys(
             ("unknown_id", "length", "crc", "counter", "out_of_range"), 0)
@@ -327,6 +362,10 @@ class BenchClient:
 
         self._op_values: dict[str, dict[str, float]] | None = None
         self._hb_stop = threading.Event()
+        # set once the heartbeat thread beat (or yielded to another bench) for
+        # the first time: a command sent before it would find an ECU nobody keeps
+        # alive in its safe state, and be refused
+        self._hb_decided = threading.Event()
         self._hb_thread: threading.Thread | None = None
 
         self._notifier = can.Notifier(bus, [_Listener(self)], timeout=0.1)
@@ -362,6 +401,7 @@ class BenchClient:
         if self._hb_thread is not None and self._hb_thread.is_alive():
             return
         self._hb_stop.clear()
+        self._hb_decided.clear()
         self._hb_thread = threading.Thread(target=self._cyclic_loop, name="bench-heartbeat",
                                            daemon=True)
         self._hb_thread.start()
@@ -585,6 +625,8 @@ class BenchClient:
             start = self._clock()
             deadline = start + self.response_timeout_s
             self._require_bus()
+            if self._hb_thread is not None:
+                self._hb_decided.wait(max(0.0, deadline - self._clock()))
             with self._cond:
                 while self._status is None:   # need one status: alive, and its SeqNo
                     remaining = deadline - self._clock()
@@ -645,6 +687,8 @@ class BenchClient:
             counter = self._tx_counter[spec.frame_id]
             data = self.contract.encode(name, values, counter)
             msg = can.Message(arbitration_id=spec.frame_id, data=data, is_extended_id=False)
+            with self._echo_lock:
+                self._sent_recent.append((spec.frame_id, bytes(data)))
             try:
                 self.bus.send(msg)
             except (can.CanError, OSError) as exc:   # OSError: a remote peer gone
@@ -656,12 +700,20 @@ class BenchClient:
     def _cyclic_loop(self) -> None:
         hb = self.contract.by_name["BENCH_Heartbeat"]
         period = hb.cycle_s
-        next_t = self._clock()
+        # A yielding client first listens for another bench's beat, and takes
+        # over after as long a silence: well inside the ECU's 500 ms time-out.
+        listen_s = YIELD_LISTEN_CYCLES * period
+        next_t = self._clock() + (listen_s if self.yield_heartbeat else 0.0)
+        beating = not self.yield_heartbeat
         while not self._hb_stop.wait(max(0.0, next_t - self._clock())):
             try:
-                self._send_spaced("BENCH_Heartbeat", {
-                    "HB_ProtocolVersion": self.contract.protocol_version,
-                    "HB_BenchTime_s": (self._clock() - self._t0) % 4294967.0})
+                # Once it beats it keeps beating: two yielding clients that
+                # started together must not both fall silent.
+                beating = beating or not self._other_bench_beating(listen_s)
+                if beating:
+                    self._send_spaced("BENCH_Heartbeat", {
+                        "HB_ProtocolVersion": self.contract.protocol_version,
+                        "HB_BenchTime_s": (self._clock() - self._t0) % 4294967.0})
                 with self._lock:
                     op = self._op_values
                 if op is not None:
@@ -673,8 +725,15 @@ class BenchClient:
                 log.warning("cyclic send failed: %s", exc)
                 if self._hb_stop.wait(0.5):
                     break
+            self._hb_decided.set()
             now = self._clock()
             next_t = max(next_t + period, now + period / 2)
+
+    def _other_bench_beating(self, within_s: float) -> bool:
+        """Whether another bench's BENCH_Heartbeat arrived within ``within_s``."""
+        with self._lock:
+            at = self._foreign_hb_at
+        return at is not None and self._clock() - at < within_s
 
     def _require_bus(self) -> None:
         if self._bus_error is not None:
@@ -698,7 +757,9 @@ class BenchClient:
         with self._cond:
             self.frames_rx += 1
             if spec is not None and spec.sender != "ECU":
-                return   # another bench (or our own echo): not for us
+                if spec.frame_id == self._heartbeat_id and not self._own_echo(msg):
+                    self._note_other_bench(now)
+                return   # another bench's frame (or our own echo): not for us
             if self._last_ecu_frame is not None and now - self._last_ecu_frame > ECU_GAP_S:
                 self._resync_locked(f"ECU silent for {now - self._last_ecu_frame:.1f} s")
             verdict = self._receiver.check(msg, now)
@@ -709,6 +770,24 @@ class BenchClient:
             self._last_ecu_frame = now
             self._apply(verdict.spec.name, verdict.values, now)
             self._cond.notify_all()
+
+    def _own_echo(self, msg: can.Message) -> bool:
+        with self._echo_lock:
+            return (msg.arbitration_id, bytes(msg.data)) in self._sent_recent
+
+    def _note_other_bench(self, now: float) -> None:
+        self.foreign_heartbeats += 1
+        self._foreign_hb_at = now
+        if not self._foreign_hb_logged:
+            self._foreign_hb_logged = True
+            if self.yield_heartbeat:
+                log.info("another bench keeps the ECU alive: this client sends no heartbeat "
+                         "while that one beats")
+            else:
+                log.warning("another bench sends BENCH_Heartbeat on this bus: interleaved, the "
+                            "ECU's counter check rejects about half of each bench's heartbeats "
+                            "(one-shot bench-tool commands stay quiet; a second dashboard or "
+                            "script does not)")
 
     # ------------------------------------------------- restarts and reconnections
 
@@ -727,13 +806,19 @@ class BenchClient:
 
     @property
     def link_note(self) -> str | None:
-        """One line about the last resynchronisation, for the dashboard (None if none)."""
+        """One line for the dashboard about the last resynchronisation and about
+        another bench beating on the bus (None if neither)."""
+        now = self._clock()
+        parts = []
         with self._lock:
-            if not self.link_events:
-                return None
-            t, why = self.link_events[-1]
-            n = len(self.link_events)
-        return f"resynchronised {n}x, last {self._clock() - t:.0f} s ago: {why}"
+            if self.link_events:
+                t, why = self.link_events[-1]
+                parts.append(f"resynchronised {len(self.link_events)}x, "
+                             f"last {now - t:.0f} s ago: {why}")
+            if self._foreign_hb_at is not None and now - self._foreign_hb_at < OTHER_BENCH_NOTE_S:
+                parts.append(f"another bench beats on this bus ({self.foreign_heartbeats} "
+                             "heartbeats seen; the ECU rejects about half of each's)")
+        return "; ".join(parts) or None
 
     def _apply(self, name: str, v: dict[str, Any], now: float) -> None:
         if name == "ECU_Status":

@@ -469,15 +469,10 @@ def test_bench_tool_strategy_command_against_an_emulator_process(remote_emulator
     client = BenchClient(bus, response_timeout_s=SLOW_ECU_TIMEOUT_S)
 
     def cli(*words: str) -> int:
-        # One heartbeat on the bus at a time: two benches' alive counters interleaved are
-        # rejected by the ECU's counter check (each resynchronises it), and a CLI call that
-        # outlasts 500 ms beside this client then sends the ECU into its safe state (seen
-        # once in CI: set_strategy rejected_state). The CLI beats while it runs.
-        client.stop_heartbeat()
-        try:
-            return main([*words, *args])
-        finally:
-            client.start_heartbeat()
+        # This client keeps beating, as a dashboard would: a one-shot command stays
+        # silent beside it (two benches' alive counters interleaved are half rejected
+        # by the ECU's counter check; seen once in CI: set_strategy rejected_state).
+        return main([*words, *args])
 
     try:
         client.set_operating_point(**OP)
@@ -488,6 +483,7 @@ def test_bench_tool_strategy_command_against_an_emulator_process(remote_emulator
         client.wait_for(lambda: client.status().strategy == "mixed", WAIT_S)
         assert cli("strategy", "nelder_mead") == 0
         client.wait_for(lambda: client.status().strategy == "nelder_mead", WAIT_S)
+        assert client.foreign_heartbeats == 0     # the CLI never beat beside it
     finally:
         # the process is shared, but the bench fixture sets dfp before each of its tests:
         # no assertion here that could hide the one above
