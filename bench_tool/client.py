@@ -40,10 +40,11 @@ What it does on the bus (dbc/README.md):
   another bench's ``BENCH_Heartbeat`` from the echo of its own (by the frame's
   bytes, which carry our counter and bench time) and counts them in
   :attr:`BenchClient.foreign_heartbeats`. With ``yield_heartbeat=True`` (the
-  CLI's one-shot commands) it listens for three cycles before its first beat
-  and sends none while another bench's comes at least every three cycles (it
-  takes over after such a silence, and once it beats it keeps beating, so two
-  yielding clients never both fall silent); its first command waits for that
+  CLI's one-shot commands) it listens 250-400 ms before its first beat and
+  sends none while another bench beats; it takes over after 250-400 ms of
+  silence of the other (a stalled or closed dashboard) and falls silent again
+  when the other beats again (the silence drawn at random each time, so that
+  two yielding clients settle on one); its first command waits for the first
   decision. A long-running client keeps beating and says in :attr:`BenchClient.link_note`
   (the dashboard's link line) and once in the log that another bench beats.
 - Commands (``BENCH_Command``) carry a new ``CMD_SeqNo`` and return when
@@ -73,6 +74,7 @@ import collections
 import logging
 import os
 import queue
+import random
 import threading
 import time
 from dataclasses import dataclass
@@ -107,10 +109,10 @@ _FLAG_PREFIX = "ST_F_"
 #: reconnection) and forgets its alive counters: the first valid frame after
 #: a gap is accepted (dbc/README.md). Longer than any cycle time of the DBC.
 ECU_GAP_S = 1.0
-#: Heartbeat cycles a yielding client listens for another bench before it
-#: beats itself, and the silence after which it takes over (3 x 100 ms: the
-#: ECU's heartbeat time-out is 500 ms).
-YIELD_LISTEN_CYCLES = 3.0
+#: Range of the silence, in heartbeat cycles, after which a yielding client
+#: beats itself: at start-up (it listens first) and when the other bench
+#: stops (2.5-4 x 100 ms: the ECU's heartbeat time-out is 500 ms).
+YIELD_TAKEOVER_CYCLES = (2.5, 4.0)
 #: How long [s] the dashboard's link line says that another bench beats
 #: after its last heartbeat was seen.
 OTHER_BENCH_NOTE_S = 10.0
@@ -288,6 +290,8 @@ class BenchClient:
     :param yield_heartbeat: send no heartbeat while another bench's is on the
         bus (for a short command beside a running dashboard; see the module
         docstring). The operating-point frames are sent either way.
+    :param takeover_s: with ``yield_heartbeat``, the other bench's silence
+        after which this one beats; default drawn from 250-400 ms each time.
     :param response_timeout_s: how long a request waits for the ECU before
         :class:`NoEcuResponse` (also: no frame at all for this long while waiting);
         default three ``ECU_Status`` ``GenMsgTimeoutTime`` of the DBC (1.5 s).
@@ -299,10 +303,12 @@ class BenchClient:
 
     def __init__(self, bus: can.BusABC, dbc_path: str | os.PathLike[str] | None = None, *,
                  heartbeat: bool = True, yield_heartbeat: bool = False,
-                 response_timeout_s: float | None = None,
+                 takeover_s: float | None = None, response_timeout_s: float | None = None,
                  ack_timeout_s: float | None = None, report_queue: int = 10_000):
         self.bus = bus
         self.yield_heartbeat = yield_heartbeat
+        self.takeover_s = takeover_s
+        self._rng = random.Random()
         self.contract = Contract(dbc_path, policy=BENCH_POLICY)
         status = self.contract.by_name["ECU_Status"]
         # Defaults from the DBC: a request may take three status timeouts, and
@@ -700,16 +706,21 @@ class BenchClient:
     def _cyclic_loop(self) -> None:
         hb = self.contract.by_name["BENCH_Heartbeat"]
         period = hb.cycle_s
-        # A yielding client first listens for another bench's beat, and takes
-        # over after as long a silence: well inside the ECU's 500 ms time-out.
-        listen_s = YIELD_LISTEN_CYCLES * period
-        next_t = self._clock() + (listen_s if self.yield_heartbeat else 0.0)
+        # A yielding client listens first, takes over after a silence of the
+        # other bench (well inside the ECU's 500 ms time-out; a stalled dashboard
+        # must not leave the ECU unattended) and falls silent again when that
+        # bench beats again. The silence it waits for is drawn at random each
+        # time, so two yielding clients do not keep taking over together.
+        takeover_s = self._draw_takeover_s(period)
+        started = next_t = self._clock()
         beating = not self.yield_heartbeat
         while not self._hb_stop.wait(max(0.0, next_t - self._clock())):
             try:
-                # Once it beats it keeps beating: two yielding clients that
-                # started together must not both fall silent.
-                beating = beating or not self._other_bench_beating(listen_s)
+                if self.yield_heartbeat:
+                    if beating and self._other_bench_beating(1.5 * period):
+                        beating, takeover_s = False, self._draw_takeover_s(period)
+                    elif not beating and not self._other_bench_beating(takeover_s, since=started):
+                        beating = True
                 if beating:
                     self._send_spaced("BENCH_Heartbeat", {
                         "HB_ProtocolVersion": self.contract.protocol_version,
@@ -725,14 +736,24 @@ class BenchClient:
                 log.warning("cyclic send failed: %s", exc)
                 if self._hb_stop.wait(0.5):
                     break
-            self._hb_decided.set()
+            if beating or self.foreign_heartbeats:   # we beat, or another bench does
+                self._hb_decided.set()
             now = self._clock()
-            next_t = max(next_t + period, now + period / 2)
+            # silent, it looks again soon: the take-over must not wait a whole cycle
+            next_t = max(next_t + period, now + period / 2) if beating else now + period / 5
 
-    def _other_bench_beating(self, within_s: float) -> bool:
-        """Whether another bench's BENCH_Heartbeat arrived within ``within_s``."""
+    def _draw_takeover_s(self, period: float) -> float:
+        if self.takeover_s is not None:
+            return self.takeover_s
+        return self._rng.uniform(*YIELD_TAKEOVER_CYCLES) * period
+
+    def _other_bench_beating(self, within_s: float, since: float | None = None) -> bool:
+        """Whether another bench's BENCH_Heartbeat arrived within ``within_s``;
+        with ``since`` (a time of our clock), a silence counts only from then."""
         with self._lock:
             at = self._foreign_hb_at
+        if since is not None:
+            at = since if at is None else max(at, since)
         return at is not None and self._clock() - at < within_s
 
     def _require_bus(self) -> None:

@@ -472,6 +472,8 @@ def test_bench_tool_strategy_command_against_an_emulator_process(remote_emulator
         # This client keeps beating, as a dashboard would: a one-shot command stays
         # silent beside it (two benches' alive counters interleaved are half rejected
         # by the ECU's counter check; seen once in CI: set_strategy rejected_state).
+        # Whether it stays silent depends on this client's thread keeping time under
+        # load (else the CLI takes over): tests/test_two_benches.py checks that part.
         return main([*words, *args])
 
     try:
@@ -483,7 +485,6 @@ def test_bench_tool_strategy_command_against_an_emulator_process(remote_emulator
         client.wait_for(lambda: client.status().strategy == "mixed", WAIT_S)
         assert cli("strategy", "nelder_mead") == 0
         client.wait_for(lambda: client.status().strategy == "nelder_mead", WAIT_S)
-        assert client.foreign_heartbeats == 0     # the CLI never beat beside it
     finally:
         # the process is shared, but the bench fixture sets dfp before each of its tests:
         # no assertion here that could hide the one above
