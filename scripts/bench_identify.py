@@ -321,12 +321,16 @@ def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
     truth = {name: getattr(getattr(inj, group), attr) for name, (group, attr) in SHARED.items()}
     row["stroke_err_pct"] = 100 * (params["mechanics.stroke_m"]["value"] / truth["mechanics.stroke_m"] - 1)
     row["r20_err_pct"] = 100 * (params["coil.r20_ohm"]["value"] / truth["coil.r20_ohm"] - 1)
-    covered = {}
+    covered, half = {}, {}
     for name, v in truth.items():
         ci = params.get(name, {}).get("ci95")
         if ci and all(map(math.isfinite, ci)):
             covered[name] = bool(ci[0] <= v <= ci[1])
+            value = params[name]["value"]
+            half[name] = 100 * (ci[1] - ci[0]) / 2 / abs(value) if value else math.inf
     row["covered"] = covered
+    row["half_width_pct"] = half
+    row["interval_method"] = d["fit"]["after"].get("interval_method", "")
     w = d.get("where_it_showed")
     if w:
         ch = "lift" if w.get("lift_excess_before") and case["effect"] in (
@@ -380,9 +384,12 @@ def foreign(n: int, events: int, with_effects: bool, current_only: int,
 
 
 def _foreign_summary(rows: list[dict], total_s: float) -> dict:
+    import numpy as np
+
     free = [r for r in rows if r["effect"] is None and r["lift"]]
     ok = [r for r in free if r["after_current"] <= 2 and (r["after_lift"] or 0) <= 2]
     cov = [v for r in free for v in r["covered"].values()]
+    half = [v for r in free for v in r.get("half_width_pct", {}).values()]
     lib = [r for r in rows if r["effect"] in LIBRARY]
     named = [r for r in lib if r["added"][:1] == [r["effect"]]]
     out = [r for r in rows if r["effect"] == "elastic_pole_stop"]
@@ -393,6 +400,8 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         "r20_within_2pct": sum(abs(r["r20_err_pct"]) <= 2 for r in free),
         "effect_free_nothing_added": sum(not r["added"] for r in free),
         "coverage": (sum(cov) / len(cov)) if cov else None, "coverage_n": len(cov),
+        "median_half_width_pct": float(np.median(half)) if half else None,
+        "interval_method": next((r["interval_method"] for r in free if r.get("interval_method")), ""),
         "library_cases": len(lib), "library_named_right": len(named),
         "library_cut_3x": sum((r.get("where_cut") or 0) >= 3 for r in named),
         "outside_cases": len(out), "outside_claimed": sum(bool(r["added"]) for r in out),
@@ -409,7 +418,8 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         f"R20 within 2 %: {s['r20_within_2pct']}/{s['effect_free']}; nothing added: "
         f"{s['effect_free_nothing_added']}/{s['effect_free']}",
         f"interval coverage (shared parameters, effect-free): "
-        f"{_fmt(s['coverage'], '.0%')} of {s['coverage_n']}",
+        f"{_fmt(s['coverage'], '.0%')} of {s['coverage_n']}, median half-width "
+        f"{_fmt(s['median_half_width_pct'], '.1f')} % of the value ({s['interval_method'] or '-'})",
         f"library effects named right: {s['library_named_right']}/{s['library_cases']} "
         f"(cut >= 3x where it shows: {s['library_cut_3x']})",
         f"outside the library: claimed {s['outside_claimed']}/{s['outside_cases']}",

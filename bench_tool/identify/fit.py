@@ -10,21 +10,48 @@ the natural units of :mod:`.model` (relative for positive parameters), so
 The Jacobian is a forward difference computed as one batch of simulations
 (all parameter perturbations times all events, on both cores).
 
-Confidence intervals come from the Jacobian at the optimum,
-cov = s^2 (J^T J)^-1, inflated by n / n_eff where n_eff is the number of
-independent residual samples (the residual of a dynamic model is rarely
-white; ignoring that would make the intervals far too narrow).
+Confidence intervals (:data:`INTERVAL_METHOD`) do not assume white residuals
+or a model of the truth's structure; both were measured to fail on injectors
+the model does not share code with (coverage 27 % of 59 with the classical
+s^2 (J^T J)^-1 inflated by n / n_eff):
+
+1. **Cluster-robust sandwich, events as clusters** (:func:`cluster_covariance`):
+   cov = G/(G-1) (n-1)/(n-k) A (sum_g s_g s_g^T) A with A = (J^T J)^-1 and
+   s_g = J_g^T r_g the score of event g (Liang & Zeger 1986; White 1982 for
+   a misspecified model; CR1 as Cameron & Miller 2015, J. Human Resources
+   50(2), statsmodels' ``cov_cluster``). Events are independent records; a
+   residual correlated within an event (model error follows the bounce
+   pattern) enters through the score sums, with no assumption on its
+   autocorrelation. The quantile is Student's t with G - 1 degrees of
+   freedom (Cameron & Miller's advice for few clusters). With fewer than
+   :data:`MIN_CLUSTERS` events: s^2 (J^T J)^-1 inflated by n / n_eff (n_eff
+   the number of independent residual samples) and the normal quantile.
+2. **Consider covariance of the held parameters** (:func:`consider`; Schmidt's
+   "consider" analysis, Tapley, Schutz & Born 2004, *Statistical Orbit
+   Determination*, Sec. 6.6): a parameter the fit holds (the magnetic
+   geometry the model does not free, one screened out as unidentifiable) is
+   known only to within its box, taken as +-2 standard deviations in natural
+   units. The estimate's sensitivity to it, S = -(J^T J)^-1 J^T J_c, adds
+   S P_c S^T. Without it a fitted parameter that trades off against held
+   geometry (the coil turns against the held path lengths and areas) got
+   an interval of +-0.02 % around a value 40 % off.
+
+The loop calls :func:`consider` for the models it reports; a fit alone
+(candidate tests, controls) carries only the sandwich.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
+from scipy import stats
 from scipy.optimize import least_squares
+from statsmodels.stats.sandwich_covariance import cov_cluster
 
 from .blas import single_threaded_blas
 from .evaluate import Prediction, predict_many
@@ -34,6 +61,16 @@ from .model import ModelSpace
 
 FD_STEP = 1e-3
 Z95 = 1.959963984540054
+#: Fewer events than this: no cluster sandwich (too few clusters to estimate the score variance).
+MIN_CLUSTERS = 4
+#: A held parameter's box is this many standard deviations wide (+-2 sd: a 95 % prior range).
+BOX_SDS = 4.0
+#: What the notes and the JSON say about the intervals.
+INTERVAL_METHOD = ("95 % intervals: cluster-robust sandwich covariance with the events as "
+                   "clusters (CR1), Student's t with events - 1 degrees of freedom, plus the "
+                   "consider covariance of the held parameters (each known to +-2 sd = its box)")
+INTERVAL_METHOD_FEW = ("95 % intervals: s^2 (J^T J)^-1 inflated by n / n_eff of the residual's "
+                       "autocorrelation (fewer than 4 events: no cluster sandwich), normal quantile")
 
 
 @dataclass(frozen=True)
@@ -55,6 +92,11 @@ class Residual:
     def vector(self) -> np.ndarray:
         parts = [p for pair in zip(self.current, self.lift, strict=False) for p in pair]
         return np.concatenate(parts) if parts else np.zeros(0)
+
+    def groups(self) -> np.ndarray:
+        """The event index of every element of :meth:`vector` (the clusters of the sandwich)."""
+        sizes = [c.size + l.size for c, l in zip(self.current, self.lift, strict=False)]
+        return np.repeat(np.arange(len(sizes)), sizes).astype(int)
 
     def segments(self) -> list[np.ndarray]:
         return [s for s in self.current + self.lift if s.size]
@@ -147,6 +189,12 @@ class FitResult:
     bic: float
     wall_s: float
     residual: Residual | None = field(default=None, repr=False)
+    #: how ``cov`` was computed (:data:`INTERVAL_METHOD` or :data:`INTERVAL_METHOD_FEW`)
+    interval_method: str = ""
+    #: the quantile of the 95 % intervals (t with events - 1 dof, or normal)
+    quantile: float = Z95
+    #: held parameters whose uncertainty is in ``cov`` (:func:`consider`)
+    considered: tuple[str, ...] = ()
 
     @property
     def sse(self) -> float:
@@ -228,6 +276,78 @@ def covariance(J: np.ndarray, s2: float, inflation: float) -> np.ndarray:
     except np.linalg.LinAlgError:
         inv = np.full_like(JtJ, np.inf)
     return inv * s2 * inflation
+
+
+def cluster_covariance(J: np.ndarray, r: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """CR1 cluster-robust sandwich of a least-squares fit (module docstring, item 1).
+
+    :param J: Jacobian of the residual (n x k, natural units)
+    :param r: the residual at the optimum (n)
+    :param groups: cluster (event) index of every residual element (n, int)
+    """
+    bread = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+    return np.asarray(cov_cluster((J * r[:, None], bread), np.asarray(groups, dtype=int)))
+
+
+def parameter_covariance(J: np.ndarray, res: Residual) -> tuple[np.ndarray, float, str]:
+    """(covariance in natural units, quantile of the 95 % interval, method) of a fit (module
+    docstring): the cluster sandwich with events as clusters, or the classical covariance
+    inflated by n / n_eff with fewer than :data:`MIN_CLUSTERS` events."""
+    r = res.vector()
+    n, k = J.shape
+    groups = res.groups()
+    n_groups = int(np.unique(groups).size) if n else 0
+    if n_groups >= MIN_CLUSTERS and n > k:
+        return (cluster_covariance(J, r, groups), float(stats.t.ppf(0.975, n_groups - 1)),
+                INTERVAL_METHOD)
+    n_eff = min(effective_n_pooled(res.segments()), float(n))
+    s2 = float(r @ r) / max(n - k, 1)
+    return covariance(J, s2, n / max(n_eff, 1.0)), Z95, INTERVAL_METHOD_FEW
+
+
+def interval_table(space: ModelSpace, names: Sequence[str], z: np.ndarray, se: np.ndarray,
+                   quantile: float) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
+    """(95 % interval [physical unit], standard error [natural units]) of each parameter."""
+    ci, se_rel = {}, {}
+    for j, name in enumerate(names):
+        spec = space.specs[name]
+        a, b = spec.from_z(z[j] - quantile * se[j]), spec.from_z(z[j] + quantile * se[j])
+        if not spec.log:
+            a = max(a, spec.lo) if spec.lo == 0 else a
+        ci[name] = (float(min(a, b)), float(max(a, b)))
+        se_rel[name] = float(se[j])
+    return ci, se_rel
+
+
+def held_parameters(space: ModelSpace, result: FitResult) -> list[str]:
+    """The parameters of ``space`` that ``result`` holds (effects are never held: they are
+    free once in the model)."""
+    return [n for n in space.specs if n not in result.names and not n.startswith("effect.")]
+
+
+def consider(objective: Objective, result: FitResult, held: Sequence[str] | None = None) -> FitResult:
+    """``result`` with the consider covariance of the held parameters added (module docstring,
+    item 2): every held parameter ``h`` is known to within its box (+-2 sd,
+    :data:`BOX_SDS`), and the estimate moves by S = -(J^T J)^-1 J^T J_h per unit of it.
+    Parameters without an interval (on a bound) keep none. Costs one batch of simulations
+    (one per held parameter)."""
+    space = objective.space
+    held = [h for h in (held_parameters(space, result) if held is None else held)
+            if h in space.specs and h not in result.names]
+    if not held or not result.names or result.residual is None:
+        return result
+    Jc, _ = jacobian(objective, held, result.values, result.residual)
+    sd = np.array([(b - a) / BOX_SDS for a, b in (space.specs[h].z_bounds() for h in held)])
+    J = result.jac
+    S = -np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True) @ (J.T @ Jc)
+    cov = result.cov + (S * sd ** 2) @ S.T
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    ci, se_rel = interval_table(space, result.names, result.x, se, result.quantile)
+    keep = set(result.ci95)
+    used = tuple(h for h, col in zip(held, Jc.T, strict=False) if np.any(col))
+    return dataclasses.replace(result, cov=cov, ci95={n: v for n, v in ci.items() if n in keep},
+                               se_rel={n: v for n, v in se_rel.items() if n in keep},
+                               considered=used)
 
 
 def information_criteria(sse: float, n: int, n_eff: float, k: int) -> tuple[float, float]:
@@ -360,20 +480,17 @@ def fit(objective: Objective, names: Sequence[str], start: Mapping[str, float] |
     sse = float(r @ r)
     n_eff = min(effective_n_pooled(res.segments()), float(n))
     s2 = sse / max(n - k, 1)
-    cov = covariance(J, s2, n / max(n_eff, 1.0)) if k else np.zeros((0, 0))
+    if k:
+        cov, quantile, method = parameter_covariance(J, res)
+    else:
+        cov, quantile, method = np.zeros((0, 0)), Z95, ""
     se = np.sqrt(np.maximum(np.diag(cov), 0.0)) if k else np.zeros(0)
-    ci, se_rel = {}, {}
-    for j, name in enumerate(names):
-        spec = space.specs[name]
-        a, b = spec.from_z(z[j] - Z95 * se[j]), spec.from_z(z[j] + Z95 * se[j])
-        if not spec.log:
-            a = max(a, spec.lo) if spec.lo == 0 else a
-        ci[name] = (float(min(a, b)), float(max(a, b)))
-        se_rel[name] = float(se[j])
+    ci, se_rel = interval_table(space, names, z, se, quantile)
     aic, bic = information_criteria(sse, n, n_eff, k)
     if progress is not None:
         progress.finish(f"SSE/n {sse / max(n, 1):.4g}")
     return FitResult(names=names, x=np.asarray(z), values=values, cost=0.5 * sse, fun=r, jac=J,
                      success=success, status=status, message=message, nfev=counters["nfev"],
                      njev=counters["njev"], n_obs=n, n_eff=n_eff, s2=s2, cov=cov, se_rel=se_rel,
-                     ci95=ci, aic=aic, bic=bic, wall_s=time.perf_counter() - t0, residual=res)
+                     ci95=ci, aic=aic, bic=bic, wall_s=time.perf_counter() - t0, residual=res,
+                     interval_method=method, quantile=quantile)

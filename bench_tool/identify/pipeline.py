@@ -34,8 +34,8 @@ from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, sc
 from .events import EventSetup, OffStage, setup_event
 from .basefit import fit_base
 from .initial import initialise
-from .fit import (FitResult, Objective, Progress, Weights, fit, identifiable, jacobian,
-                  weak_directions)
+from .fit import (FitResult, Objective, Progress, Weights, consider, fit, identifiable,
+                  jacobian, weak_directions)
 from .measurement import Measurement, read_measurement
 from .metrics import noise_sigma
 from .model import DRIVES, ModelError, ModelSpace, make_space
@@ -167,7 +167,9 @@ class IdentifyResult:
 def _fit_summary(f: FitResult) -> dict:
     return {"free": list(f.names), "nfev": f.nfev, "njev": f.njev, "success": f.success,
             "message": f.message, "sse_per_sample": f.sse / max(f.n_obs, 1), "n_obs": f.n_obs,
-            "n_eff": f.n_eff, "aic": f.aic, "bic": f.bic, "wall_s": f.wall_s}
+            "n_eff": f.n_eff, "aic": f.aic, "bic": f.bic, "wall_s": f.wall_s,
+            "interval_method": f.interval_method, "interval_quantile": f.quantile,
+            "considered": list(f.considered)}
 
 
 class IdentifyError(ValueError):
@@ -638,10 +640,29 @@ def unexplained_reason(d: Diagnosis, added: Sequence[str]) -> str:
             + (f" beyond {', '.join(added)}" if added else ""))
 
 
+def with_considered(state: ModelState, data: LoopData) -> None:
+    """The state's intervals with the uncertainty of its held parameters (:func:`.fit.consider`)."""
+    if not state.fit.considered:
+        state.fit = consider(data.objective(state.space), state.fit)
+
+
+def interval_note(f: FitResult) -> str:
+    """What the reported intervals are (the method, the held parameters considered)."""
+    if not f.interval_method:
+        return ""
+    held = (f"; considered: {', '.join(f.considered)}" if f.considered else "")
+    return f"{f.interval_method}{held}"
+
+
 def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
            t_start: float) -> IdentifyResult:
     """The result of the loop (identifiability, unexplained residual, where it showed)."""
     before, after = search.before, search.current
+    for state in (before, after):
+        with_considered(state, data)
+    note = interval_note(after.fit)
+    if note:
+        notes = notes + [note]
     not_identified = dict(base.not_identified)
     for name, side in base.on_bound.items():
         if name in after.fit.names and name not in after.fit.ci95:

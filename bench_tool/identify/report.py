@@ -213,8 +213,8 @@ def markdown(result: IdentifyResult, d: dict, images: dict[str, str]) -> str:
     fb, fa = d["fit"]["before"], d["fit"]["after"]
     lines.append(f"Fit: before {fb['nfev']} evaluations / {fb['njev']} Jacobians "
                  f"({fb['wall_s']:.1f} s), after {fa['nfev']} / {fa['njev']} ({fa['wall_s']:.1f} s); "
-                 f"whole run {d['wall_s']:.1f} s. Confidence intervals from the Jacobian, "
-                 "inflated by n / n_eff of the residual's autocorrelation.")
+                 f"whole run {d['wall_s']:.1f} s. "
+                 f"{fa.get('interval_method') or 'Confidence intervals from the Jacobian.'}")
     lines.append("")
     return "\n".join(lines)
 
