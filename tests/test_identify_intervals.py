@@ -28,8 +28,8 @@ import numpy as np
 from scipy import stats
 
 import truth_injector
-from bench_tool.identify.fit import (INTERVAL_METHOD, MIN_CLUSTERS, Z95, Residual, covariance,
-                                     parameter_covariance)
+from bench_tool.identify.fit import (CONSIDER_METHOD, INTERVAL_METHOD, MIN_CLUSTERS, Z95, Residual,
+                                     cluster_covariance, covariance, parameter_covariance)
 from bench_tool.identify.metrics import effective_n_pooled
 from bench_tool.identify.pipeline import IdentifyOptions, identify
 
@@ -71,6 +71,21 @@ def test_cluster_sandwich_covers_a_per_event_error_the_old_intervals_miss():
     # noise alone gives 0.023 -- the old intervals are ~6x too narrow
     assert hits_new / reps >= 0.90
     assert hits_old / reps < 0.5
+
+
+def test_cluster_covariance_is_the_delete_one_event_jackknife():
+    """For a linear model the CR3 covariance equals (G-1)/G sum_g (b_(-g) - b)(b_(-g) - b)^T
+    of the refits without event g (the jackknife about the full estimate)."""
+    rng = np.random.default_rng(11)
+    _, X, res = _offset_fit(rng, events=6, samples=40)
+    X = X * rng.uniform(0.5, 2.0, X.shape)       # unequal leverage between events
+    y = X @ np.array([1.0, 2.0]) + np.repeat(rng.normal(0, 0.5, 6), 40) + rng.normal(0, 1, 240)
+    beta = np.linalg.lstsq(X, y, rcond=None)[0]
+    groups = np.repeat(np.arange(6), 40)
+    deltas = [np.linalg.lstsq(X[groups != g], y[groups != g], rcond=None)[0] - beta
+              for g in range(6)]
+    jack = 5 / 6 * sum(np.outer(d, d) for d in deltas)
+    assert np.allclose(cluster_covariance(X, X @ beta - y, groups), jack, rtol=1e-9)
 
 
 def test_few_events_fall_back_to_the_classical_covariance():
@@ -125,5 +140,5 @@ def test_intervals_cover_the_independent_truth_where_the_old_ones_did_not(tmp_pa
     assert np.median(list(half.values())) < 0.5, half
     # the report says which intervals these are
     d = r.to_dict()
-    assert d["fit"]["after"]["interval_method"] == INTERVAL_METHOD
+    assert d["fit"]["after"]["interval_method"] == f"{INTERVAL_METHOD}, {CONSIDER_METHOD}"
     assert any(n.startswith(INTERVAL_METHOD) for n in d["notes"])

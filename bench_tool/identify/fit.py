@@ -15,17 +15,24 @@ or a model of the truth's structure; both were measured to fail on injectors
 the model does not share code with (coverage 27 % of 59 with the classical
 s^2 (J^T J)^-1 inflated by n / n_eff):
 
-1. **Cluster-robust sandwich, events as clusters** (:func:`cluster_covariance`):
-   cov = G/(G-1) (n-1)/(n-k) A (sum_g s_g s_g^T) A with A = (J^T J)^-1 and
-   s_g = J_g^T r_g the score of event g (Liang & Zeger 1986; White 1982 for
-   a misspecified model; CR1 as Cameron & Miller 2015, J. Human Resources
-   50(2), statsmodels' ``cov_cluster``). Events are independent records; a
-   residual correlated within an event (model error follows the bounce
-   pattern) enters through the score sums, with no assumption on its
-   autocorrelation. The quantile is Student's t with G - 1 degrees of
-   freedom (Cameron & Miller's advice for few clusters). With fewer than
-   :data:`MIN_CLUSTERS` events: s^2 (J^T J)^-1 inflated by n / n_eff (n_eff
-   the number of independent residual samples) and the normal quantile.
+1. **Delete-one-event jackknife, linearised** (:func:`cluster_covariance`):
+   the CR3 cluster-robust sandwich with the events as clusters,
+   cov = (G-1)/G A (sum_g t_g t_g^T) A, A = (J^T J)^-1, t_g = (I - M_g A)^-1 s_g,
+   s_g = J_g^T r_g the score of event g and M_g = J_g^T J_g its information.
+   A (I - M_g A)^-1 s_g is exactly the change of the Gauss-Newton estimate
+   when event g is left out, so this is the jackknife over events without
+   the refits (Bell & McCaffrey 2002, Survey Methodology 28(2); Cameron &
+   Miller 2015, J. Human Resources 50(2), Sec. VI.B; White 1982 for a
+   misspecified model). Events are independent records; a residual
+   correlated within an event (model error follows the bounce pattern) enters
+   through the score sums, with no assumption on its autocorrelation, and an
+   event that alone pulls a parameter widens its interval (the plain CR1
+   sandwich, statsmodels' ``cov_cluster``, was measured to cover 42 % of 53
+   against 73 % for this one). The quantile is Student's t with G - 1
+   degrees of freedom (Cameron & Miller's advice for few clusters). With
+   fewer than :data:`MIN_CLUSTERS` events: s^2 (J^T J)^-1 inflated by
+   n / n_eff (n_eff the number of independent residual samples) and the
+   normal quantile.
 2. **Consider covariance of the held parameters** (:func:`consider`; Schmidt's
    "consider" analysis, Tapley, Schutz & Born 2004, *Statistical Orbit
    Determination*, Sec. 6.6): a parameter the fit holds (the magnetic
@@ -51,7 +58,6 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy import stats
 from scipy.optimize import least_squares
-from statsmodels.stats.sandwich_covariance import cov_cluster
 
 from .blas import single_threaded_blas
 from .evaluate import Prediction, predict_many
@@ -61,16 +67,18 @@ from .model import ModelSpace
 
 FD_STEP = 1e-3
 Z95 = 1.959963984540054
-#: Fewer events than this: no cluster sandwich (too few clusters to estimate the score variance).
+#: Fewer events than this: no jackknife over events (too few to estimate the score variance).
 MIN_CLUSTERS = 4
 #: A held parameter's box is this many standard deviations wide (+-2 sd: a 95 % prior range).
 BOX_SDS = 4.0
 #: What the notes and the JSON say about the intervals.
-INTERVAL_METHOD = ("95 % intervals: cluster-robust sandwich covariance with the events as "
-                   "clusters (CR1), Student's t with events - 1 degrees of freedom, plus the "
-                   "consider covariance of the held parameters (each known to +-2 sd = its box)")
+INTERVAL_METHOD = ("95 % intervals: delete-one-event jackknife (CR3 cluster-robust sandwich, "
+                   "linearised), Student's t with events - 1 degrees of freedom")
 INTERVAL_METHOD_FEW = ("95 % intervals: s^2 (J^T J)^-1 inflated by n / n_eff of the residual's "
-                       "autocorrelation (fewer than 4 events: no cluster sandwich), normal quantile")
+                       "autocorrelation (fewer than 4 events: no jackknife over events), normal "
+                       "quantile")
+#: What :func:`consider` adds to the method.
+CONSIDER_METHOD = "plus the consider covariance of the held parameters (each known to +-2 sd = its box)"
 
 
 @dataclass(frozen=True)
@@ -279,19 +287,31 @@ def covariance(J: np.ndarray, s2: float, inflation: float) -> np.ndarray:
 
 
 def cluster_covariance(J: np.ndarray, r: np.ndarray, groups: np.ndarray) -> np.ndarray:
-    """CR1 cluster-robust sandwich of a least-squares fit (module docstring, item 1).
+    """CR3 cluster-robust covariance = the linearised delete-one-cluster jackknife (module
+    docstring, item 1). A cluster that alone fixes a direction (I - M_g A singular) makes
+    the covariance infinite: without it the data do not fix the parameters.
 
     :param J: Jacobian of the residual (n x k, natural units)
     :param r: the residual at the optimum (n)
     :param groups: cluster (event) index of every residual element (n, int)
     """
+    k = J.shape[1]
     bread = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
-    return np.asarray(cov_cluster((J * r[:, None], bread), np.asarray(groups, dtype=int)))
+    labels = np.unique(groups)
+    scores = np.empty((labels.size, k))
+    for row, g in enumerate(labels):
+        Jg = J[groups == g]
+        try:
+            scores[row] = np.linalg.solve(np.eye(k) - (Jg.T @ Jg) @ bread, Jg.T @ r[groups == g])
+        except np.linalg.LinAlgError:
+            return np.full((k, k), np.inf)
+    g_n = labels.size
+    return (g_n - 1) / g_n * bread @ (scores.T @ scores) @ bread
 
 
 def parameter_covariance(J: np.ndarray, res: Residual) -> tuple[np.ndarray, float, str]:
     """(covariance in natural units, quantile of the 95 % interval, method) of a fit (module
-    docstring): the cluster sandwich with events as clusters, or the classical covariance
+    docstring): the jackknife over events (CR3), or the classical covariance
     inflated by n / n_eff with fewer than :data:`MIN_CLUSTERS` events."""
     r = res.vector()
     n, k = J.shape
@@ -347,7 +367,8 @@ def consider(objective: Objective, result: FitResult, held: Sequence[str] | None
     used = tuple(h for h, col in zip(held, Jc.T, strict=False) if np.any(col))
     return dataclasses.replace(result, cov=cov, ci95={n: v for n, v in ci.items() if n in keep},
                                se_rel={n: v for n, v in se_rel.items() if n in keep},
-                               considered=used)
+                               considered=used,
+                               interval_method=f"{result.interval_method}, {CONSIDER_METHOD}")
 
 
 def information_criteria(sse: float, n: int, n_eff: float, k: int) -> tuple[float, float]:
