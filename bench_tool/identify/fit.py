@@ -203,6 +203,9 @@ class FitResult:
     quantile: float = Z95
     #: held parameters whose uncertainty is in ``cov`` (:func:`consider`)
     considered: tuple[str, ...] = ()
+    #: after :func:`consider`: the standard errors from the data alone (what the data
+    #: cannot fix, whatever the held parameters are), else empty
+    se_data: dict[str, float] = field(default_factory=dict)
 
     @property
     def sse(self) -> float:
@@ -367,7 +370,7 @@ def consider(objective: Objective, result: FitResult, held: Sequence[str] | None
     used = tuple(h for h, col in zip(held, Jc.T, strict=False) if np.any(col))
     return dataclasses.replace(result, cov=cov, ci95={n: v for n, v in ci.items() if n in keep},
                                se_rel={n: v for n, v in se_rel.items() if n in keep},
-                               considered=used,
+                               considered=used, se_data=dict(result.se_rel),
                                interval_method=f"{result.interval_method}, {CONSIDER_METHOD}")
 
 

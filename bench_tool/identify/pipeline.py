@@ -613,9 +613,11 @@ CURRENT_ONLY_WEAK = ("mechanics.k_res_upper", "mechanics.k_res_lower", "mechanic
 
 
 def poorly_identified(after: ModelState, use_lift: bool, skip: Mapping[str, str]) -> dict[str, str]:
-    """Fitted parameters whose 95 % interval is wide (log: beyond x/÷1.5; linear: includes 0)."""
+    """Fitted parameters whose 95 % interval from the data alone is wide (log: beyond x/÷1.5;
+    linear: includes 0); the held parameters' share (:func:`.fit.consider`) does not count:
+    it says how far the value depends on them, not what these data fix."""
     poorly: dict[str, str] = {}
-    for name, se in after.fit.se_rel.items():
+    for name, se in (after.fit.se_data or after.fit.se_rel).items():
         spec = after.space.specs[name]
         if spec.log and se > math.log(1.5) / 1.96:
             poorly[name] = f"95 % interval wider than x/÷1.5 (se {100 * se:.0f} %)"
@@ -624,7 +626,7 @@ def poorly_identified(after: ModelState, use_lift: bool, skip: Mapping[str, str]
     if not use_lift:
         for name in CURRENT_ONLY_WEAK:
             if name in after.fit.names and name not in poorly and name not in skip:
-                se = after.fit.se_rel.get(name, 0.0)
+                se = (after.fit.se_data or after.fit.se_rel).get(name, 0.0)
                 if se > 0.1:
                     poorly[name] = f"current only: standard error {100 * se:.0f} %"
     return poorly
