@@ -108,13 +108,15 @@ def _bench():
 
 def test_intervals_cover_the_independent_truth_where_the_old_ones_did_not(tmp_path):
     """Effect-free injector #0 of ``bench_identify.py --foreign``: 12 events, 5 mA / 1 um,
-    through the whole loop, the events built as the benchmark builds them."""
+    through the loop without candidate effects, the events built as the benchmark builds them."""
     bench = _bench()
     inj = truth_injector.draw_injector(0, sense_stage=False).injector
     specs = [bench._on_grid(s) for s in truth_injector.draw_events(inj, 12, 0)]
     path = tmp_path / "case0.csv"
     truth_injector.write_case(path, inj, specs, 0, traces=truth_injector.simulate_events(inj, specs))
-    r = identify([path], options=IdentifyOptions(progress=False))
+    # no candidate effects: the intervals of the paper's model are the subject (and the
+    # effect search would triple the CPU time)
+    r = identify([path], options=IdentifyOptions(progress=False, candidates=()))
     f, sp = r.after.fit, r.after.space
     truth = {n: getattr(getattr(inj, g), a) for n, (g, a) in bench.SHARED.items()}
     names = [n for n in f.names if n in truth and n in f.ci95]
