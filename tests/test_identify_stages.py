@@ -249,10 +249,13 @@ def test_unexplained_reason_and_poorly_identified():
     fit = SimpleNamespace(se_rel={"mechanics.mass_kg": 0.5, "coil.r20_ohm": 0.001,
                                   "mechanics.k_res_upper": 20.0},
                           values=dict(space.values), names=("mechanics.mass_kg", "coil.r20_ohm",
-                                                            "mechanics.k_res_upper"))
+                                                            "mechanics.k_res_upper"), se_data={})
     state = SimpleNamespace(space=space, fit=fit)
     poor = poorly_identified(state, use_lift=True, skip={})
     assert set(poor) == {"mechanics.mass_kg", "mechanics.k_res_upper"}
+    # after consider(): the data's own standard errors judge, not the held parameters' share
+    fit.se_data = {"mechanics.mass_kg": 0.01, "coil.r20_ohm": 0.001, "mechanics.k_res_upper": 20.0}
+    assert set(poorly_identified(state, use_lift=True, skip={})) == {"mechanics.k_res_upper"}
 
 
 def test_initialise_uses_only_training_samples(foreign_file):
