@@ -12,7 +12,16 @@ the optimum), over several seeds of the ADC noise:
 * the bouncing energies at both stops from the reconstructed lift (Eq. 16)
   and from the true lift (Eq. 15), same function and window.
 
-Usage: ``scripts/bench_observer.py [--seeds N] [--out FILE.json]``.
+With ``--scatter N`` also, on N injectors drawn from the manufacturing
+scatter (the fleet study's injectors of seed ``--scatter-seed``), at each
+injector's settled optimum (its W_best pattern, fired for ``--settle``
+cycles and then measured for ``--cycles``, with the ECU's ADC noise and
+rail-pressure ripple): per stop the ratio mean Eq. 16 / mean Eq. 15, its
+median and worst over the injectors
+(``ecu_emulator.studies.observer_accuracy``); JSON key ``"scatter"``.
+
+Usage: ``scripts/bench_observer.py [--seeds N] [--scatter N] [--scatter-seed S]
+[--settle N] [--cycles N] [--out FILE.json]``.
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +38,7 @@ from ecu_emulator.controller.acquisition import Acquisition, AcquisitionConfig
 from ecu_emulator.controller.observer import (AutoZero, ObserverConfig, PositionObserver,
                                               TemperatureObserver, lift_error_stats)
 from ecu_emulator.plant import DrivePattern, OperatingPoint, default_injector, simulate_batch
+from ecu_emulator.studies.observer_accuracy import ObserverCheck, check_injector, summarize_checks
 
 PATTERNS = {
     "no brake": DrivePattern(),
@@ -56,9 +67,57 @@ def evaluate(trace, noise: bool, bias_C: float, drift: str, seed: int) -> dict:
             "t_est_C": temp.estimate_C}
 
 
+def scatter(n: int, check: ObserverCheck, con) -> dict:
+    """The scatter check of the module docstring on injectors 0..n-1; prints
+    a table per injector and the summary when ``con`` (a rich console) is given."""
+    t0 = time.perf_counter()
+    results = []
+    for i in range(n):
+        results.append(check_injector(i, check))
+        if con is None:
+            print(f"bench_observer: scatter injector {i + 1} of {n} done", file=sys.stderr)
+    summary = summarize_checks(results)
+    summary.update(seed=check.seed, settle=check.settle, cycles=check.cycles,
+                   run_s=time.perf_counter() - t0)
+    if con is not None:
+        from rich.table import Table
+        t = Table(title=f"Eq. 16 / Eq. 15 at the settled optimum, {n} injectors from the scatter "
+                        f"(seed {check.seed}; mean over {check.cycles} cycles after "
+                        f"{check.settle}; W16 cv = std W16 / mean W15)")
+        for col in ("injector", "R20 [ohm]", "W_best open", "W16/W15 open", "W16 cv open",
+                    "W_best close", "W16/W15 close", "W16 cv close"):
+            t.add_column(col, justify="right")
+        for r in results:
+            o, c = r["stops"]["opening"], r["stops"]["closing"]
+            t.add_row(str(r["index"]), f"{r['injector']['r20_ohm']:.2f}", f"{o['w_best']:.2e}",
+                      f"{o['ratio']:.2f}", f"{o['w16_cv']:.2f}", f"{c['w_best']:.2e}",
+                      f"{c['ratio']:.2f}", f"{c['w16_cv']:.2f}")
+        con.print(t)
+        t = Table(title="summary over the scatter (limit: median within 1.3x either way)")
+        for col in ("stop", "median W16/W15", "worst", "min", "max", "within 1.3x",
+                    "median W16 cv"):
+            t.add_column(col, justify="right")
+        for stop in ("opening", "closing"):
+            v = summary[stop]
+            t.add_row(stop, f"{v['median_ratio']:.2f}", f"{v['worst_ratio']:.2f}",
+                      f"{v['min_ratio']:.2f}", f"{v['max_ratio']:.2f}",
+                      f"{v['within_1.3']} of {n}", f"{v['median_w16_cv']:.2f}")
+        con.print(t)
+        con.print(f"{summary['run_s']:.0f} s")
+    return {"summary": summary, "injectors": results}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=8, help="ADC noise seeds per case (default 8)")
+    ap.add_argument("--scatter", type=int, default=0, metavar="N",
+                    help="also check N injectors from the manufacturing scatter at their "
+                         "settled optimum (default 0: off)")
+    ap.add_argument("--scatter-seed", type=int, default=0, help="seed of the scatter (default 0)")
+    ap.add_argument("--settle", type=int, default=ObserverCheck.settle,
+                    help=f"cycles at the optimum before measuring (default {ObserverCheck.settle})")
+    ap.add_argument("--cycles", type=int, default=ObserverCheck.cycles,
+                    help=f"measured cycles per injector (default {ObserverCheck.cycles})")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     ns = ap.parse_args(argv)
     if ns.out is not None and not ns.out.parent.is_dir():
@@ -66,6 +125,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if ns.seeds < 1:
         print("bench_observer: --seeds must be >= 1", file=sys.stderr)
+        return 2
+    if ns.scatter < 0 or ns.settle < 0 or ns.cycles < 2:
+        print("bench_observer: need --scatter >= 0, --settle >= 0 and --cycles >= 2",
+              file=sys.stderr)
         return 2
     traces = dict(zip(PATTERNS, simulate_batch(default_injector(), [OperatingPoint()] * 2,
                                                list(PATTERNS.values()))))
@@ -115,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
                           f"{r['w16_open_mean'] - r['w15_open']:+.1e}",
                           f"{r['w16_close_mean'] - r['w15_close']:+.1e}")
             con.print(t)
+    if ns.scatter:
+        out["scatter"] = scatter(ns.scatter, ObserverCheck(ns.scatter_seed, ns.settle, ns.cycles),
+                                 con)
     if con is None:
         print(json.dumps(out, indent=1))
     if ns.out is not None:
