@@ -292,6 +292,20 @@ def _clip(v, hi):
 
 
 @njit(cache=True, error_model="numpy")
+def _open_at(phi_raw, q_scale, e_end, i_f, a, b, open_fraction, n_turns, phi_grid, theta_grid, theta_slopes,
+             grid_inv, phi_max, slope_end, r_gap_per_m, g_residual, stroke):
+    """Whether the preliminary estimate (``phi_raw - e_end q_scale``) puts
+    the needle beyond ``open_fraction`` of the stroke over samples
+    ``a .. b - 1`` (median; False for an empty range, as numpy's NaN median)."""
+    x = np.empty(max(b - a, 0))
+    for k in range(a, b):
+        x[k - a] = _clip(lift_from_flux(phi_raw[k] - e_end * q_scale[k], i_f[k], n_turns, phi_grid, theta_grid,
+                                        theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m, g_residual,
+                                        stroke), stroke)
+    return median(x, 0, x.size) > open_fraction * stroke
+
+
+@njit(cache=True, error_model="numpy")
 def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                         slope_end, r_gap_per_m, g_residual, stroke, i_min, t_end_avg,
                         drift_model, use_open_state, smoothing, rest_tolerance, open_fraction,
@@ -332,6 +346,26 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, t
     by_charge = q_end > 0
     for k in range(n):
         q_scale[k] = q[k] / q_end if by_charge else t[k] / t_end
+    a_ss, b_ss = 0, 0
+    if has_steady:
+        a_ss = first_at_or_above(t, ss_t0)
+        b_ss = first_above(t, ss_t1)
+    # The rest test's reference: the open steady state when the needle is
+    # open there, else the end state (see observer.py).
+    e_rest, rest_scale = e_end, q_scale
+    if has_steady and b_ss > a_ss and _open_at(phi_raw, q_scale, e_end, i_f, a_ss, b_ss, open_fraction,
+                                               n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
+                                               phi_max, slope_end, r_gap_per_m, g_residual, stroke):
+        q_ss = np_mean(q, a_ss, b_ss)
+        phi_open = flux_at_lift(ss_i, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
+                                slope_end, r_gap_per_m, g_residual, stroke)
+        e_rest = np_mean(phi_raw, a_ss, b_ss) - phi_open
+        if q_ss > 0:
+            rest_scale = np.empty(n)
+            for k in range(n):
+                # held after the anchor: the edges that follow it are within
+                # t_guard of it, and a charge-scaled error would grow there
+                rest_scale[k] = min(q[k] / q_ss, 1.0)
     # x_pre is needed only before the edges and in the steady window: computed there.
     tol = rest_tolerance * stroke
     changed = False
@@ -341,7 +375,7 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, t
             continue
         at_rest = True
         for k in range(j - 3, j + 1):
-            x_pre = _clip(lift_from_flux(phi_raw[k] - e_end * q_scale[k], i_f[k], n_turns,
+            x_pre = _clip(lift_from_flux(phi_raw[k] - e_rest * rest_scale[k], i_f[k], n_turns,
                                          phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m,
                                          g_residual, stroke), stroke)
             if not stroke - x_pre <= tol:
@@ -371,18 +405,9 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, t
     anchors_w = np.zeros(3)
     anchors_e = np.zeros(3)
     n_a = 1
-    a_ss, b_ss = 0, 0
-    if has_steady:
-        a_ss = first_at_or_above(t, ss_t0)
-        b_ss = first_above(t, ss_t1)
     if has_steady and use_open_state:
-        x_ss = np.empty(max(b_ss - a_ss, 0))
-        for k in range(a_ss, b_ss):
-            x_ss[k - a_ss] = _clip(lift_from_flux(phi_raw[k] - e_end * q_scale[k], i_f[k],
-                                                  n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
-                                                  slope_end, r_gap_per_m, g_residual, stroke),
-                                   stroke)
-        if median(x_ss, 0, x_ss.size) > open_fraction * stroke:
+        if _open_at(phi_raw, q_scale, e_end, i_f, a_ss, b_ss, open_fraction, n_turns, phi_grid, theta_grid,
+                    theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m, g_residual, stroke):
             phi_open = flux_at_lift(ss_i, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                                     slope_end, r_gap_per_m, g_residual, stroke)
             anchors_t[n_a] = np_mean(t, a_ss, b_ss)

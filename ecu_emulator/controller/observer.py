@@ -375,7 +375,14 @@ class ObserverConfig:
     - ``rest_tolerance``: the needle counts as resting at the pole across a
       commanded edge when the preliminary estimate stays within this
       fraction of the stroke of it for the 4 samples before the edge (at
-      the steady state it is exactly at the stroke, clipped).
+      the steady state it is exactly at the stroke, clipped). The
+      preliminary estimate for this test is corrected by the flux error at
+      the open steady state (held after it, scaled by the charge before
+      it) when the needle is open there, else by the end state's: the end
+      state's error includes the switch-off edge itself while it is not yet
+      bridged (some 70 nWb), which put the needle 1-2 um short of the pole
+      on some boards (0.1 % voltage-gain errors), left the edge unbridged
+      and the opening energy 3-5x too high.
     - ``t_window_s``, ``t_guard_s``, ``max_rel_change``: the open steady
       state (as for Eq. 14); ``open_fraction``: the preliminary estimate
       must put the needle beyond this fraction of the stroke there.
