@@ -59,7 +59,7 @@ def evaluate(trace, noise: bool, bias_C: float, drift: str, seed: int) -> dict:
     temp = TemperatureObserver(default_injector().coil, initial_C=20.0, bias_C=bias_C)
     temp.update(ev)
     rec = PositionObserver(config=ObserverConfig(drift_model=drift)).reconstruct(
-        ev, temp.resistance_ohm)
+        ev, temp.resistance_ohm, noise_var=az.noise_var)
     st = lift_error_stats(trace.t_s, trace.lift_m, rec, tuple(im.t_s for im in trace.impacts[:4]))
     return {"rms_um": st["rms_m"] * 1e6, "max_um": st["max_abs_m"] * 1e6,
             "at_impacts_um": [e * 1e6 for e in st["at_impacts_m"]],

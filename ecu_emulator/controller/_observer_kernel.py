@@ -435,7 +435,8 @@ def reconstruct_lift(t, phi_raw, q, i_f, cuts, n_turns, phi_grid, theta_grid, th
     """Second half of PositionObserver.reconstruct: the drift correction
     (two-term with the coefficients ``c0``, ``c1``, else piecewise through
     the anchors), Eq. 7 per sample, the observable mask, the filled and
-    clipped lift. Returns ``(phi, x, observable)``."""
+    clipped lift. Returns ``(phi, x, x_raw, observable)`` (``x_raw``: before
+    the clip)."""
     n = t.size
     corr = np.zeros(n)
     if two_term:
@@ -455,9 +456,10 @@ def reconstruct_lift(t, phi_raw, q, i_f, cuts, n_turns, phi_grid, theta_grid, th
                               slope_end, r_gap_per_m, g_residual, stroke)
         observable[k] = abs(i_f[k]) >= i_min and phi[k] > 0.0 and np.isfinite(x[k])
     fill_unobservable(t, x, observable)
+    x_raw = x.copy()
     for k in range(n):
         x[k] = _clip(x[k], stroke)
-    return phi, x, observable
+    return phi, x, x_raw, observable
 
 
 @njit(cache=True, error_model="numpy")
@@ -559,3 +561,120 @@ def flux_array_at_lift(i, lift, n_turns, phi_grid, theta_grid, theta_slopes, gri
         out[k] = flux_at_lift(i[k], lift, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end,
                               r_gap_per_m, g_residual, stroke)
     return out
+
+
+# --------------------------------------------------------------------------
+# Variance of the reconstructed lift from the channels' white noise
+# --------------------------------------------------------------------------
+
+@njit(cache=True, error_model="numpy")
+def _rw_cov(k, a, b):
+    """mean over j in [a, b) of min(k, j): the covariance of a unit random
+    walk at sample k with its mean over the window [a, b)."""
+    if k <= a:
+        return float(k)
+    if k >= b - 1:
+        return (a + b - 1) / 2.0
+    return ((k - a + 1) * (a + k) / 2.0 + (b - 1 - k) * k) / (b - a)
+
+
+@njit(cache=True, error_model="numpy")
+def _rw_var(a, b):
+    """Variance of the mean over [a, b) of a unit random walk."""
+    m = b - a
+    return a + (m - 1) * (2.0 * m - 1.0) / (6.0 * m)
+
+
+@njit(cache=True, error_model="numpy")
+def lift_variance(t, phi, phi_raw, q, i, observable, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
+                  phi_max, slope_end, r_gap_per_m, g_residual, stroke, r_coil, var_u, var_i,
+                  a_ss, b_ss, k_end, w_ss, w_end):
+    """Variance [m^2] per sample of the reconstructed lift from white noise
+    of the coil-voltage (``var_u`` [V^2]) and coil-current (``var_i``
+    [A^2]) channels, to first order (observer.py, "Noise").
+
+    The flux integral's error is a random walk of step variance
+    ``(var_u + r_coil^2 var_i) (dt / N)^2`` minus the drift correction,
+    which is linear in the anchors' errors: ``w_ss[k]`` and ``w_end[k]``
+    are the correction's weights on the open steady state's error (window
+    ``[a_ss, b_ss)``, ``b_ss = a_ss`` when there is none) and on the end
+    state's (``[k_end, n)``); each anchor also carries the model-flux error
+    of its mean current. The lift is ``x = g_res + stroke - (N i -
+    Theta(phi)) / (R' phi)``: ``dx/di = -N / (R' phi)``, ``dx/dphi = (g +
+    Theta'(phi) / R') / phi``. 0 where the sample is not observable."""
+    n = t.size
+    dt = (t[n - 1] - t[0]) / (n - 1)
+    sw2 = (var_u + r_coil * r_coil * var_i) * (dt / n_turns) ** 2
+    has_ss = b_ss > a_ss
+    v_end = _rw_var(k_end, n)
+    i_end = np_mean(i, k_end, n)
+    h_i = 1e-3
+    dphi_end = (flux_at_lift(i_end + h_i, 0.0, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
+                             slope_end, r_gap_per_m, g_residual, stroke)
+                - flux_at_lift(i_end - h_i, 0.0, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
+                               slope_end, r_gap_per_m, g_residual, stroke)) / (2 * h_i)
+    var_d_end = dphi_end * dphi_end * var_i / (n - k_end)
+    v_ss, c_se, var_d_ss = 0.0, 0.0, 0.0
+    if has_ss:
+        v_ss = _rw_var(a_ss, b_ss)
+        c_se = (a_ss + b_ss - 1) / 2.0
+        i_ss = np_mean(i, a_ss, b_ss)
+        dphi_ss = (flux_at_lift(i_ss + h_i, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
+                                phi_max, slope_end, r_gap_per_m, g_residual, stroke)
+                   - flux_at_lift(i_ss - h_i, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
+                                  phi_max, slope_end, r_gap_per_m, g_residual, stroke)) / (2 * h_i)
+        var_d_ss = dphi_ss * dphi_ss * var_i / (b_ss - a_ss)
+    out = np.zeros(n)
+    h_phi = 1e-10
+    for k in range(n):
+        if not observable[k]:
+            continue
+        al, be = w_ss[k], w_end[k]
+        rw = k - 2.0 * be * _rw_cov(k, k_end, n) + be * be * v_end
+        if has_ss:
+            rw += -2.0 * al * _rw_cov(k, a_ss, b_ss) + al * al * v_ss + 2.0 * al * be * c_se
+        var_phi = max(sw2 * rw + al * al * var_d_ss + be * be * var_d_end, 0.0)
+        p = phi[k]
+        theta = iron_mmf(p, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end)
+        dtheta = (iron_mmf(p + h_phi, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end)
+                  - iron_mmf(p - h_phi, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end)) / (2 * h_phi)
+        gap = (n_turns * i[k] - theta) / (p * r_gap_per_m)
+        dx_di = n_turns / (r_gap_per_m * p)
+        dx_dphi = (gap + dtheta / r_gap_per_m) / p
+        out[k] = dx_di * dx_di * var_i + dx_dphi * dx_dphi * var_phi
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def correction_weights(t, phi_raw, q, drift_model, n_a, anchors_t, anchors_w, two_term, a00, a01, a10, a11):
+    """The drift correction's weights per sample on the open steady state's
+    error and on the end state's (reconstruct_lift's correction is linear
+    in the anchors' errors): ``(w_ss, w_end)``. Two-term: ``[phi_raw, q]
+    A^-1``; piecewise: the interpolation weights of the anchors (the one at
+    switch-on has no error)."""
+    n = t.size
+    w_ss = np.zeros(n)
+    w_end = np.zeros(n)
+    if two_term:
+        det = a00 * a11 - a01 * a10
+        # A^-1 = [[a11, -a01], [-a10, a00]] / det; corr = [phi_raw, q] A^-1 [e_ss, e_end]
+        for k in range(n):
+            w_ss[k] = (phi_raw[k] * a11 - q[k] * a10) / det
+            w_end[k] = (-phi_raw[k] * a01 + q[k] * a00) / det
+        return w_ss, w_end
+    basis = t if drift_model == DRIFT_TIME else q
+    # anchors: 0 = switch-on (no error), 1 = the open state when n_a == 3, last = the end
+    for seg in range(1, n_a):
+        t0, t1 = anchors_t[seg - 1], anchors_t[seg]
+        b0, b1 = anchors_w[seg - 1], anchors_w[seg]
+        last = seg == n_a - 1
+        for m in range(n):
+            if t[m] > t0 and (last or t[m] <= t1):
+                lam = (basis[m] - b0) / (b1 - b0) if b1 - b0 > 0 else 1.0
+                if last:
+                    w_end[m] += lam
+                else:
+                    w_ss[m] += lam
+                if seg - 1 == 1:
+                    w_ss[m] += 1.0 - lam
+    return w_ss, w_end

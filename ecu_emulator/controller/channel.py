@@ -604,7 +604,8 @@ class CylinderController:
         u_meas = float(np_mean(u_s, 0, u_s.size))       # = np.mean, compiled
         rec: Reconstruction | None
         try:
-            rec = self.position.reconstruct(ev, self.temperature.resistance_ohm)
+            rec = self.position.reconstruct(ev, self.temperature.resistance_ohm,
+                                            noise_var=self.autozero.noise_var)
             w_o = rec.bouncing_energy("pole", self.config.window)
             w_c = rec.bouncing_energy("seat", self.config.window)
             onset = motion_onset(rec.t_s, rec.lift_m, rec.stroke_m, rec.t_off_s)

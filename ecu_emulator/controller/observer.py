@@ -68,7 +68,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from ..plant._numpy_exact import np_mean
-from ..plant.energy import EnergyWindow, bouncing_energy
+from ..plant.energy import EnergyWindow, bouncing_energy, debiased_energy
 from ..plant.materials import MU_0
 from ..plant.parameters import CoilParameters, InjectorParameters, default_injector
 from ..plant.temperature import coil_temperature_C
@@ -224,6 +224,16 @@ class AutoZero:
         self.n = 0
         self.offset_u_V = 0.0
         self.offset_i_A = 0.0
+        #: White-noise variances [V^2], [A^2] of the two channels (the
+        #: pre-trigger samples' variance about their own mean, averaged the
+        #: same way); the position observer's noise model uses them.
+        self.var_u_V2 = 0.0
+        self.var_i_A2 = 0.0
+
+    @property
+    def noise_var(self) -> tuple[float, float] | None:
+        """``(var_u [V^2], var_i [A^2])`` once an event was seen, else None."""
+        return (self.var_u_V2, self.var_i_A2) if self.n else None
 
     def apply(self, event: SampledEvent) -> SampledEvent:
         """Update the offsets with this event's pre-trigger samples and
@@ -232,8 +242,12 @@ class AutoZero:
             self.n = min(self.n + 1, self.n_max)
             w = 1.0 / self.n
             u0, i0 = event.u_coil_zero_V, event.i_coil_zero_A
-            self.offset_u_V += w * (float(np_mean(u0, 0, u0.size)) - self.offset_u_V)
-            self.offset_i_A += w * (float(np_mean(i0, 0, i0.size)) - self.offset_i_A)
+            mu, mi = float(np_mean(u0, 0, u0.size)), float(np_mean(i0, 0, i0.size))
+            self.offset_u_V += w * (mu - self.offset_u_V)
+            self.offset_i_A += w * (mi - self.offset_i_A)
+            if u0.size > 1:
+                self.var_u_V2 += w * (float(np.var(u0, ddof=1)) - self.var_u_V2)
+                self.var_i_A2 += w * (float(np.var(i0, ddof=1)) - self.var_i_A2)
         if self.n == 0:
             return event
         return SampledEvent(event.t_s, event.u_coil_V - self.offset_u_V,
@@ -424,11 +438,23 @@ class Reconstruction:
     anchor_errors_Wb: tuple[float, ...]
     drift_model: str
     steady: SteadyState | None = field(default=None)
+    #: The lift before the clip to [0, stroke] [m] (None: not kept).
+    lift_raw_m: np.ndarray | None = field(default=None)
+    #: Variance of the lift from the channels' white noise [m^2] per sample
+    #: (None: no noise model given to ``reconstruct``).
+    lift_var_m2: np.ndarray | None = field(default=None)
 
     def bouncing_energy(self, stop: str, window: EnergyWindow | None = None) -> float:
-        """Eq. 16 from the reconstructed lift, same function and window as Eq. 15."""
-        return bouncing_energy(self.t_s, self.lift_m, self.stroke_m, self.t_off_s, stop,
-                               window or EnergyWindow())
+        """Eq. 16 from the reconstructed lift, same function and window as Eq. 15.
+
+        At the seat, with a noise model (``lift_var_m2``), the expected
+        contribution of the noise is removed (:func:`debiased_energy`,
+        see "Noise" in the module docstring)."""
+        w = window or EnergyWindow()
+        if stop == "seat" and self.lift_var_m2 is not None and self.lift_raw_m is not None:
+            return debiased_energy(self.t_s, self.lift_m, self.lift_raw_m, self.lift_var_m2,
+                                   self.stroke_m, self.t_off_s, stop, w)
+        return bouncing_energy(self.t_s, self.lift_m, self.stroke_m, self.t_off_s, stop, w)
 
 
 _DRIFT_CODES = {"charge": _k.DRIFT_CHARGE, "time": _k.DRIFT_TIME, "two-term": _k.DRIFT_TWO_TERM}
@@ -463,14 +489,18 @@ class PositionObserver:
         self._drift_code = _DRIFT_CODES[self.config.drift_model]
 
     def reconstruct(self, event: SampledEvent, r_coil_ohm: float,
-                    steady: SteadyState | None | EllipsisType = ...) -> Reconstruction:
+                    steady: SteadyState | None | EllipsisType = ...,
+                    noise_var: tuple[float, float] | None = None) -> Reconstruction:
         """Reconstruct flux and lift of one event with coil resistance ``r_coil_ohm`` [ohm].
 
         ``steady``: the event's open steady state if the caller already has
         it for this observer's window (:func:`find_steady_state` with
         ``t_window_s``, ``t_guard_s``, ``max_rel_change``); by default it is
-        found here. Raises ``numpy.linalg.LinAlgError`` when the two-term
-        drift system is singular."""
+        found here. ``noise_var``: the white-noise variances ``(var_u
+        [V^2], var_i [A^2])`` of the coil channels (:attr:`AutoZero.noise_var`);
+        with them the result carries the lift's error variance (module
+        docstring, "Noise"). Raises ``numpy.linalg.LinAlgError`` when the
+        two-term drift system is singular."""
         c = self.config
         model = self.model
         if steady is ...:
@@ -490,9 +520,13 @@ class PositionObserver:
             # flux (gain of the voltage channel) and a charge-proportional
             # one (resistance error). Offsets are gone with the auto-zero.
             c0, c1 = _solve_2x2(system, float(anchors_e[1]), float(anchors_e[2]))
-        phi, x, observable = _k.reconstruct_lift(
+        phi, x, x_raw, observable = _k.reconstruct_lift(
             event.t_s, phi_raw, q, i_f, cuts, *args, c.i_min_A, self._drift_code, c.smoothing,
             n_a, anchors_t, anchors_w, anchors_e, two_term, float(c0), float(c1))
+        var = None
+        if noise_var is not None:
+            var = self._lift_variance(event, r_coil_ohm, steady, noise_var, phi, phi_raw, q, i_f,
+                                      observable, n_a, anchors_t, anchors_w, two_term, system)
         n_a -= 1
         mode = "two-term" if two_term else f"{c.drift_model}-{n_a}"
         return Reconstruction(t_s=event.t_s, flux_Wb=phi, lift_m=x, observable=observable,
@@ -500,7 +534,28 @@ class PositionObserver:
                               r_used_ohm=float(r_coil_ohm),
                               anchors_s=tuple(float(v) for v in anchors_t[1:n_a + 1]),
                               anchor_errors_Wb=tuple(float(v) for v in anchors_e[1:n_a + 1]),
-                              drift_model=mode, steady=steady)
+                              drift_model=mode, steady=steady, lift_raw_m=x_raw,
+                              lift_var_m2=var)
+
+    def _lift_variance(self, event: SampledEvent, r_coil_ohm: float, steady: SteadyState | None,
+                       noise_var: tuple[float, float], phi: np.ndarray, phi_raw: np.ndarray,
+                       q: np.ndarray, i_f: np.ndarray, observable: np.ndarray, n_a: int,
+                       anchors_t: np.ndarray, anchors_w: np.ndarray, two_term: bool,
+                       system: np.ndarray) -> np.ndarray:
+        """The lift's error variance per sample [m^2] (module docstring, "Noise")."""
+        t = event.t_s
+        n = t.size
+        k_end = int(np.searchsorted(t, t[n - 1] - self.config.t_end_avg_s, side="left"))
+        a_ss = b_ss = 0
+        if steady is not None and n_a == 3:          # the open state is an anchor
+            a_ss = int(np.searchsorted(t, steady.t_start_s, side="left"))
+            b_ss = int(np.searchsorted(t, steady.t_end_s, side="right"))
+        w_ss, w_end = _k.correction_weights(t, phi_raw, q, self._drift_code, n_a, anchors_t,
+                                            anchors_w, two_term, *(float(v) for v in system))
+        return _k.lift_variance(t, phi, phi_raw, q, i_f, observable, self.model.n_turns,
+                                *self.model._kernel_args(), float(r_coil_ohm),
+                                float(noise_var[0]), float(noise_var[1]), a_ss, b_ss, k_end,
+                                w_ss, w_end)
 
 
 @dataclass(frozen=True)

@@ -90,3 +90,27 @@ def bouncing_energy_kernel(t, lift_raw, stroke, t_off, to_pole, t_window, t_dead
         end = py_min(end, t_off)
     end = py_min(end, t[n - 1])
     return window_integral_kernel(t, y, start, end) / t_window
+
+
+@njit(cache=True, error_model="numpy")
+def debiased_energy_kernel(t, lift, lift_raw, var, stroke, t_off, to_pole, t_window, t_deadline_open,
+                           t_deadline_close, arrival_tolerance):
+    """energy.debiased_energy: ``(W, B)``, the window integral of
+    ``(d_raw / stroke)^2 - var / stroke^2`` and of ``var / stroke^2``, each
+    over ``t_window``; the window from the clipped ``lift``."""
+    n = t.size
+    y = np.empty(n)
+    b = np.empty(n)
+    s2 = stroke * stroke
+    for k in range(n):
+        r = _distance(lift_raw[k], stroke, to_pole) / stroke
+        b[k] = var[k] / s2
+        y[k] = r * r - b[k]
+    start = window_start_kernel(t, lift, stroke, t_off, to_pole, t_deadline_open,
+                                t_deadline_close, arrival_tolerance)
+    end = start + t_window
+    if to_pole:
+        end = py_min(end, t_off)
+    end = py_min(end, t[n - 1])
+    return (window_integral_kernel(t, y, start, end) / t_window,
+            window_integral_kernel(t, b, start, end) / t_window)

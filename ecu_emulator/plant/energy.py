@@ -19,6 +19,15 @@ is meant to reach*, integrated over a window that cannot be dodged:
 
 The same function serves Eq. 15 (true lift) and Eq. 16 (lift reconstructed
 by the controller's observer), so both use the same window.
+
+An estimate of the lift with a known error variance ``v`` per sample
+(white ADC noise through the observer) squares its noise into the energy:
+``E[(d + e)^2] = d^2 + v``, a floor as large as the optimum itself at the
+seat. :func:`debiased_energy` removes it: the same window, the unclipped
+estimate, ``(d / stroke)^2 - v / stroke^2`` integrated (an unbiased
+estimate of W to first order), and never less than ``floor_fraction`` of
+the removed term, so an event indistinguishable from rest still reads
+positive (the search strategies take logarithms).
 """
 
 from __future__ import annotations
@@ -102,3 +111,32 @@ def bouncing_energy(t_s: np.ndarray, lift_m: np.ndarray, stroke_m: float, t_off_
         t_s, lift_m, float(stroke_m), float(t_off_s),
         _to_pole(stop), window.t_window_s, window.t_deadline_open_s, window.t_deadline_close_s,
         window.arrival_tolerance))
+
+
+#: An energy with its noise removed reads at least this fraction of the
+#: noise term (see the module docstring).
+DEBIASED_FLOOR_FRACTION = 0.1
+
+
+def debiased_energy(t_s: np.ndarray, lift_m: np.ndarray, lift_raw_m: np.ndarray,
+                    lift_var_m2: np.ndarray, stroke_m: float, t_off_s: float, stop: str,
+                    window: EnergyWindow = EnergyWindow(),
+                    floor_fraction: float = DEBIASED_FLOOR_FRACTION) -> float:
+    """Bouncing energy of a noisy lift estimate with the noise's expected
+    contribution removed (module docstring), dimensionless.
+
+    :param lift_m: the estimate clipped to [0, stroke] [m] (the window start).
+    :param lift_raw_m: the same estimate before the clip [m] (the integrand).
+    :param lift_var_m2: its error variance per sample [m^2].
+    :param floor_fraction: the result is at least this fraction of the removed term.
+    """
+    t_s, lift_m = _as_float_array(t_s), _as_float_array(lift_m)
+    raw, var = _as_float_array(lift_raw_m), _as_float_array(lift_var_m2)
+    _check_record(t_s, lift_m)
+    _check_record(t_s, raw)
+    _check_record(t_s, var)
+    w, b = _k.debiased_energy_kernel(
+        t_s, lift_m, raw, var, float(stroke_m), float(t_off_s), _to_pole(stop),
+        window.t_window_s, window.t_deadline_open_s, window.t_deadline_close_s,
+        window.arrival_tolerance)
+    return float(max(w, floor_fraction * b))
