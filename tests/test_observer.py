@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -186,3 +187,43 @@ def test_the_two_term_solve_is_numpys_solve_and_refuses_a_singular_system():
         assert _solve_2x2(a, e[0], e[1]) == tuple(np.linalg.solve(a.reshape(2, 2), e))
     with pytest.raises(np.linalg.LinAlgError):
         _solve_2x2(np.array([1.0, 2.0, 2.0, 4.0]), 1.0, 1.0)
+
+
+# ------------------------------------------------------------- at the optimum, on the scatter
+
+def test_eq16_within_1_3x_of_eq15_at_the_settled_optimum_on_scatter_injectors():
+    """Issue 13: at each injector's settled optimum (its W_best pattern, the
+    ECU's ADC noise and rail ripple, auto-zero settled), the energy the
+    controller computes (Eq. 16) over the true one (Eq. 15), mean over 30
+    cycles: the median over five injectors from the scatter (study seed 2,
+    neither the seed the observer was developed on nor the held-out one)
+    within 1.3x either way at both stops (measured: opening 0.88-1.04,
+    median 1.02; closing 0.76-1.53, median 1.16). The observer before issue
+    13 fails here: closing 1.96-2.92, median 2.44 (the ADC noise squared
+    into the seat energy); its opening (1.02) fails on other injectors
+    (seed 0: 2.8x on one in four, an unbridged switch-off edge)."""
+    from ecu_emulator.studies.metrics import QUICK_SEARCH
+    from ecu_emulator.studies.observer_accuracy import (ObserverCheck, check_injector,
+                                                        summarize_checks)
+    check = ObserverCheck(seed=2, settle=40, cycles=30, space=QUICK_SEARCH)
+    res = [check_injector(i, check) for i in range(5)]
+    summary = summarize_checks(res)
+    ratios = {s: [round(r["stops"][s]["ratio"], 2) for r in res] for s in ("opening", "closing")}
+    for stop in ("opening", "closing"):
+        assert 1 / 1.3 <= summary[stop]["median_ratio"] <= 1.3, (stop, ratios)
+
+
+def test_auto_zero_measures_the_channels_white_noise(traces):
+    """The auto-zero's noise variances are the converters' specified white
+    noise (0.5 mA, 10 mV RMS) within 20 % after 32 events (quantisation adds
+    a little), and 0 for an ideal converter."""
+    acq = Acquisition(1, AcquisitionConfig(noise=True), seed=3)
+    az = AutoZero()
+    for _ in range(32):
+        az.apply(acq.sample_event(0, traces["no_brake"]))
+    var_u, var_i = az.noise_var
+    assert math.sqrt(var_u) == pytest.approx(10e-3, rel=0.2)
+    assert math.sqrt(var_i) == pytest.approx(0.5e-3, rel=0.2)
+    ideal = AutoZero()
+    ideal.apply(Acquisition(1, AcquisitionConfig(noise=False), seed=3).sample_event(0, traces["no_brake"]))
+    assert ideal.noise_var == (0.0, 0.0)
