@@ -352,20 +352,29 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, t
         b_ss = first_above(t, ss_t1)
     # The rest test's reference: the open steady state when the needle is
     # open there, else the end state (see observer.py).
-    e_rest, rest_scale = e_end, q_scale
-    if has_steady and b_ss > a_ss and _open_at(phi_raw, q_scale, e_end, i_f, a_ss, b_ss, open_fraction,
-                                               n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
-                                               phi_max, slope_end, r_gap_per_m, g_residual, stroke):
+    rest_corr = np.empty(n)
+    for k in range(n):
+        rest_corr[k] = e_end * q_scale[k]
+    if has_steady and b_ss - a_ss > 1 and _open_at(phi_raw, q_scale, e_end, i_f, a_ss, b_ss, open_fraction,
+                                                   n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
+                                                   phi_max, slope_end, r_gap_per_m, g_residual, stroke):
         q_ss = np_mean(q, a_ss, b_ss)
         phi_open = flux_at_lift(ss_i, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
                                 slope_end, r_gap_per_m, g_residual, stroke)
-        e_rest = np_mean(phi_raw, a_ss, b_ss) - phi_open
-        if q_ss > 0:
-            rest_scale = np.empty(n)
-            for k in range(n):
-                # held after the anchor: the edges that follow it are within
-                # t_guard of it, and a charge-scaled error would grow there
-                rest_scale[k] = min(q[k] / q_ss, 1.0)
+        e_ss = np_mean(phi_raw, a_ss, b_ss) - phi_open
+        # The drift rate at the steady state (the true flux is constant
+        # there): the least-squares slope of the raw flux over the window.
+        t_mid = np_mean(t, a_ss, b_ss)
+        sxy, sxx = 0.0, 0.0
+        for k in range(a_ss, b_ss):
+            sxy += (t[k] - t_mid) * phi_raw[k]
+            sxx += (t[k] - t_mid) * (t[k] - t_mid)
+        rate = sxy / sxx if sxx > 0 else 0.0
+        for k in range(n):
+            if k >= b_ss:
+                rest_corr[k] = e_ss + rate * (t[k] - t_mid)
+            elif q_ss > 0:
+                rest_corr[k] = e_ss * q[k] / q_ss
     # x_pre is needed only before the edges and in the steady window: computed there.
     tol = rest_tolerance * stroke
     changed = False
@@ -375,7 +384,7 @@ def reconstruct_anchors(t, u, i, edges, r_coil, n_turns, phi_grid, theta_grid, t
             continue
         at_rest = True
         for k in range(j - 3, j + 1):
-            x_pre = _clip(lift_from_flux(phi_raw[k] - e_rest * rest_scale[k], i_f[k], n_turns,
+            x_pre = _clip(lift_from_flux(phi_raw[k] - rest_corr[k], i_f[k], n_turns,
                                          phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m,
                                          g_residual, stroke), stroke)
             if not stroke - x_pre <= tol:

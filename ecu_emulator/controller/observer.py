@@ -55,6 +55,27 @@ this module holds the models, the configuration and the typed results.
 The bouncing energy of Eq. 16 is then
 :func:`ecu_emulator.plant.energy.bouncing_energy` of the reconstructed lift,
 the same function and window as Eq. 15 uses for the true lift.
+
+Noise. Near the optimum the needle's whole deviation is a few um for some
+0.3 ms of the 1.5 ms window; Eq. 16 squares the estimate, so the estimate's
+noise adds its variance to W over the whole window. At the seat the sense
+current is ~80 mA and the flux a few uWb, where 0.5 mA of white current
+noise is ~1.6 um of lift per sample (``dx/di = -N / (R' phi)``) and the
+flux integral's random walk from the voltage noise (tied down by the end
+anchor) another ~0.5 um: the floor was 1-2x the true energy (Eq. 16 read
+2.0-2.2x Eq. 15 at the optimum, median over the scatter). So
+``reconstruct(..., noise_var=...)`` propagates the channels' white-noise
+variances (measured by :class:`AutoZero` on the idle coil) to a variance
+of the lift per sample, to first order: the current's directly through
+Eq. 7, and the flux integral's as a random walk of step variance ``(var_u
++ R^2 var_i) (dt / N)^2`` minus the drift correction (linear in the
+anchors' errors, each anchor also carrying the model-flux error of its
+mean current); and the seat energy is
+:func:`~ecu_emulator.plant.energy.debiased_energy` of the unclipped lift
+(the clip at the seat would rectify the noise instead). At the pole the
+current noise is ~0.1 um (the flux is ~70 uWb) and the clip removes a
+systematic overshoot of the saturated iron's estimate (~0.5 um beyond the
+stop), so the opening energy stays the clipped Eq. 16.
 """
 
 from __future__ import annotations
@@ -391,8 +412,10 @@ class ObserverConfig:
       fraction of the stroke of it for the 4 samples before the edge (at
       the steady state it is exactly at the stroke, clipped). The
       preliminary estimate for this test is corrected by the flux error at
-      the open steady state (held after it, scaled by the charge before
-      it) when the needle is open there, else by the end state's: the end
+      the open steady state when the needle is open there (after it: plus
+      the raw flux's drift rate over the steady window, where the true flux
+      is constant, which a resistance error makes ~4 nWb/us; before it:
+      scaled by the charge), else by the end state's: the end
       state's error includes the switch-off edge itself while it is not yet
       bridged (some 70 nWb), which put the needle 1-2 um short of the pole
       on some boards (0.1 % voltage-gain errors), left the edge unbridged
