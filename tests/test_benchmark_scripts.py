@@ -52,3 +52,28 @@ def test_bench_identify_speed_mode_runs_the_loop_it_times(tmp_path):
     assert d["events"] == 3 and d["free_parameters"] >= 10 and d["fit_nfev"] >= 1
     assert d["fit_within_target"] is True
     assert d["identify_added_effects"][:1] == ["eddy_current"]   # the recording's effect
+
+
+def test_bench_observer_scatter_writes_its_summary(tmp_path):
+    """``bench_observer.py --scatter 1`` (two cycles): the default-plant
+    keys stay, and the scatter summary and the injector's numbers are in
+    the JSON."""
+    out = tmp_path / "obs.json"
+    run = subprocess.run([sys.executable, str(REPO / "scripts" / "bench_observer.py"), "--seeds", "1",
+                          "--scatter", "1", "--settle", "0", "--cycles", "2", "--out", str(out)],
+                         capture_output=True, text=True, timeout=900, cwd=REPO)
+    assert run.returncode == 0, run.stderr
+    assert "summary over the scatter" in run.stdout
+    res = json.loads(out.read_text())
+    assert {"no brake", "braked (near optimum)", "scatter"} <= set(res)
+    summary = res["scatter"]["summary"]
+    assert summary["injectors"] == 1 and summary["cycles"] == 2
+    stops = res["scatter"]["injectors"][0]["stops"]
+    for stop in ("opening", "closing"):
+        assert summary[stop]["median_ratio"] == stops[stop]["ratio"] > 0
+
+
+def test_bench_observer_refuses_bad_counts():
+    run = subprocess.run([sys.executable, str(REPO / "scripts" / "bench_observer.py"), "--scatter", "-1"],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert run.returncode == 2 and "--scatter >= 0" in run.stderr
