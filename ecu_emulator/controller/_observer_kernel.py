@@ -597,7 +597,7 @@ def _rw_var(a, b):
 @njit(cache=True, error_model="numpy")
 def lift_variance(t, phi, phi_raw, q, i, observable, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
                   phi_max, slope_end, r_gap_per_m, g_residual, stroke, r_coil, var_u, var_i,
-                  a_ss, b_ss, k_end, w_ss, w_end):
+                  a_ss, b_ss, k_end, w_ss, w_end, k_from):
     """Variance [m^2] per sample of the reconstructed lift from white noise
     of the coil-voltage (``var_u`` [V^2]) and coil-current (``var_i``
     [A^2]) channels, to first order (observer.py, "Noise").
@@ -610,7 +610,8 @@ def lift_variance(t, phi, phi_raw, q, i, observable, n_turns, phi_grid, theta_gr
     state's (``[k_end, n)``); each anchor also carries the model-flux error
     of its mean current. The lift is ``x = g_res + stroke - (N i -
     Theta(phi)) / (R' phi)``: ``dx/di = -N / (R' phi)``, ``dx/dphi = (g +
-    Theta'(phi) / R') / phi``. 0 where the sample is not observable."""
+    Theta'(phi) / R') / phi``. 0 where the sample is not observable and
+    before sample ``k_from`` (not computed there)."""
     n = t.size
     dt = (t[n - 1] - t[0]) / (n - 1)
     sw2 = (var_u + r_coil * r_coil * var_i) * (dt / n_turns) ** 2
@@ -635,7 +636,7 @@ def lift_variance(t, phi, phi_raw, q, i, observable, n_turns, phi_grid, theta_gr
         var_d_ss = dphi_ss * dphi_ss * var_i / (b_ss - a_ss)
     out = np.zeros(n)
     h_phi = 1e-10
-    for k in range(n):
+    for k in range(k_from, n):
         if not observable[k]:
             continue
         al, be = w_ss[k], w_end[k]

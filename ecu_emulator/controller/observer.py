@@ -464,7 +464,8 @@ class Reconstruction:
     #: The lift before the clip to [0, stroke] [m] (None: not kept).
     lift_raw_m: np.ndarray | None = field(default=None)
     #: Variance of the lift from the channels' white noise [m^2] per sample
-    #: (None: no noise model given to ``reconstruct``).
+    #: from the switch-off edge on, where the seat energy uses it (0 before;
+    #: None: no noise model given to ``reconstruct``).
     lift_var_m2: np.ndarray | None = field(default=None)
 
     def bouncing_energy(self, stop: str, window: EnergyWindow | None = None) -> float:
@@ -578,7 +579,7 @@ class PositionObserver:
         return _k.lift_variance(t, phi, phi_raw, q, i_f, observable, self.model.n_turns,
                                 *self.model._kernel_args(), float(r_coil_ohm),
                                 float(noise_var[0]), float(noise_var[1]), a_ss, b_ss, k_end,
-                                w_ss, w_end)
+                                w_ss, w_end, max(int(np.searchsorted(t, event.t_off_s)) - 1, 0))
 
 
 @dataclass(frozen=True)
