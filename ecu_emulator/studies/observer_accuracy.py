@@ -70,7 +70,7 @@ def check_injector(index: int, check: ObserverCheck = ObserverCheck()) -> dict:
                            ecu.config.gas_ripple_rel)
     (tpo, tbo), (tpc, tbc) = best.y_best_us["opening"], best.y_best_us["closing"]
     ecu.set_manual_pattern(None, PulsePatternUs(tpo, tbo, tpc, tbc))
-    w = {s: ([], []) for s in STOPS}
+    w: dict[str, tuple[list[float], list[float]]] = {s: ([], []) for s in STOPS}
     for k in range(check.settle + check.cycles):
         cr = ecu.step().cylinders[0]
         if k >= check.settle:
