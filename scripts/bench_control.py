@@ -22,10 +22,16 @@ For each scenario and each of the eight channels (cylinder x stop):
   (Eq. 15) is "within 10 % of the best achievable", ``W <= 1.1 W_best``
   (``cycles_to_converge``); beside it the looser ``W <= 2 W_best`` and
   ``W <= W_best + 0.1 (W_no_brake - W_best)`` (90 % of the achievable
-  reduction). ``W_best`` comes from a dense offline search on that
-  cylinder's own plant at the scenario's operating point (simulate_batch
-  over a 20 us grid, a 5 us grid and a 1 us local refine,
-  ``controller.calibration.search``), of the energy expected over the ECU's
+  reduction). ``W_best`` (the oracle, ``studies.metrics.ORACLE_SEARCH``)
+  is the minimum, on that cylinder's own plant at the scenario's operating
+  point, of the energy expected over the ECU's rail-pressure ripple (0.5 %
+  RMS, a seven-point Gauss-Hermite rule): the basin located on 20 / 5 us
+  grids at the nominal pressure, a 10 us grid of the expectation around
+  it, then Nelder-Mead from its two best points and, after the runs, from
+  the settled pattern of the run and of the table alone (the oracle must
+  be a lower bound of what any of them holds). ``--oracle grid``: the
+  earlier 20 / 5 / 1 us grids of a three-point rule (which understates the
+  expectation next to the cliff by up to a quarter).
   rail-pressure ripple (0.5 % RMS). Measurement 1 is the first event at the
   new operating point (the supervisor reads supply and rail pressure just
   before it and reinitialises from the table, so it already fires the new
@@ -37,6 +43,18 @@ For each scenario and each of the eight channels (cylinder x stop):
   (offline, same plant and operating point) and against the table alone
   (a second ECU, same seed, in TABLE_ONLY mode, same sequence).
 
+* the oracle check: per channel the settled pattern (median of the last 5
+  patterns), its expected energy over W_best (``settled_over_best``,
+  noise-free, the oracle's rule) and ``below_best`` (``noise_free``: that
+  energy more than 1 % below W_best; ``measured``: the mean of the last 5
+  true energies more than two standard errors below, the error from the
+  settled pattern's spread over the ripple); per scenario
+  ``oracle_resolution_us`` (the final Nelder-Mead simplex, largest over the
+  channels), ``settled_over_best`` and ``below_best_fraction``; over all
+  of them ``oracle`` (both fractions should be 0). ``final_over_best`` is
+  the median of the last 5 true energies over W_best: the typical cycle,
+  not the expectation; at the oracle's own pattern it is 0.6-0.9 (most
+  cycles miss the cliff that a few hit).
 * ``mean_over_best`` per scenario, ``{"opening": x, "closing": y}``: the
   median over the channels of the mean true energy over the scenario
   divided by that channel's ``W_best`` (what the injector pays while the
@@ -44,13 +62,15 @@ For each scenario and each of the eight channels (cylinder x stop):
   also ``w_over_best``, the energy of every cycle over ``W_best``.
 
 Usage: ``scripts/bench_control.py [--out FILE.json] [--quick] [--seed N]
-[--strategy NAME]`` (``NAME`` of ``controller.strategies.STRATEGIES``).
+[--strategy NAME] [--oracle polished|grid] [--refs-cache FILE.json]``
+(``NAME`` of ``controller.strategies.STRATEGIES``).
 The JSON holds per scenario ``median_cycles_to_converge``,
 ``energy_reduction_vs_uncontrolled``, ``energy_reduction_vs_table_only``,
 ``mean_over_best`` (plus the per-channel details).
 
 As a library (``scripts/bench_optimisers.py``): :func:`make_ecus`,
-:func:`references`, :func:`run_sequence` and :func:`score_all`, for any
+:func:`references`, :func:`run_sequence`, :func:`polish_references`,
+:func:`score_all` and :func:`oracle_check`, for any
 number of cylinders drawn from the scatter.
 """
 
@@ -71,10 +91,19 @@ from ecu_emulator.controller.strategies import DEFAULT_STRATEGY, STRATEGIES
 from ecu_emulator.ecu import Ecu, EcuConfig, ThermalModel
 from ecu_emulator.ecu_types import ControlMode, CycleReport, OperatingPointCommand
 from ecu_emulator.plant import OperatingPoint
-from ecu_emulator.studies.metrics import Best, best_achievable, cycles_until
+from ecu_emulator.studies.metrics import (ORACLE_SEARCH, Best, PolishedSearch, best_achievable,
+                                          below_best, cycles_until, expected_energy, polish_from)
 
 STOPS = ("opening", "closing")
 DEFAULT_OP = OperatingPoint()
+#: ``--oracle`` choices: the polished oracle and the earlier grids.
+ORACLES = {"polished": ORACLE_SEARCH, "grid": SearchSpace()}
+#: Cycles at the end of a scored phase that make the "settled" state.
+SETTLED_CYCLES = 5
+#: A settled pattern's expected energy may fall below W_best by this much
+#: (relative) without counting as below the oracle: the polish's tolerance
+#: on the same seven-point rule.
+ORACLE_TOL_REL = 0.01
 
 
 @dataclass
@@ -121,7 +150,7 @@ def phases(quick: bool, n: int | None = None, settle: int | None = None) -> list
     ]
 
 
-def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace,
+def offline_references(ecu: Ecu, phase: Phase, space: SearchSpace | PolishedSearch,
                        cylinders: list[int] | None = None) -> dict[int, list[Best]]:
     """Per cylinder (1-based): Best at each of the phase's temperatures.
 
@@ -183,7 +212,81 @@ def run_sequence(ecu: Ecu, seq: list[Phase], log: bool = True) -> dict[str, Reco
     return out
 
 
-def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Best]]) -> dict:
+def _rows(rec: Record, cylinder: int) -> list:
+    return [next(cr for cr in r.cylinders if cr.cylinder == cylinder) for r in rec.reports]
+
+
+def settled_patterns(rec: Record, cylinder: int) -> dict[str, tuple[float, float]]:
+    """Per stop, the pattern a channel holds at the end of a phase: the
+    median per coordinate of its last :data:`SETTLED_CYCLES` patterns (a
+    probe or a line-search trial among them does not move it) [us]."""
+    last = _rows(rec, cylinder)[-SETTLED_CYCLES:]
+    po = np.median([(cr.pattern.t_p_o_us, cr.pattern.t_b_o_us) for cr in last], axis=0)
+    pc = np.median([(cr.pattern.t_p_c_us, cr.pattern.t_b_c_us) for cr in last], axis=0)
+    return {"opening": (float(po[0]), float(po[1])), "closing": (float(pc[0]), float(pc[1]))}
+
+
+def _settled_op(phase: Phase) -> OperatingPoint:
+    """The operating point of a phase's last cycles (the ramp's end)."""
+    return OperatingPoint(phase.u_V, phase.p_bar, phase.best_temps_C[-1])
+
+
+def polish_references(ecu: Ecu, seq: list[Phase], records: list[dict[str, Record]],
+                      refs: dict[str, dict[int, list[Best]]],
+                      space: PolishedSearch = ORACLE_SEARCH) -> dict[str, dict]:
+    """The oracle polished from every strategy's settled pattern (in place:
+    the last reference of each phase and cylinder, the phase's final
+    operating point); ``records``: the runs of the strategies (and the
+    table alone) on ``ecu``'s plants. Returns per phase how many channels
+    the polish lowered W_best and by how much at most (relative): what the
+    grid and its own Nelder-Mead starts had missed."""
+    out = {}
+    for ph in seq:
+        if not ph.counted:
+            continue
+        lowered, worst = 0, 0.0
+        for c, blist in refs[ph.name].items():
+            starts = {s: [settled_patterns(r[ph.name], c)[s] for r in records] for s in STOPS}
+            old = blist[-1]
+            new = polish_from(ecu.plants[c - 1], _settled_op(ph), ecu.drive_pattern(_no_brake()),
+                              old, starts, space, ecu.config.gas_ripple_rel)
+            for s in STOPS:
+                drop = 1.0 - new.w_best[s] / old.w_best[s]
+                if drop > 1e-9:
+                    lowered += 1
+                    worst = max(worst, drop)
+            blist[-1] = new
+        out[ph.name] = {"channels_lowered": lowered, "max_drop_rel": worst}
+    return out
+
+
+def settled(ecu: Ecu, phase: Phase, rec: Record, refs: dict[int, list[Best]]) -> dict:
+    """Per (cylinder, stop): the settled pattern, its expected energy and
+    spread over the ripple (noise-free, the oracle's seven-point rule) and
+    the :func:`below_best` checks against the phase's final W_best."""
+    out = {}
+    op = _settled_op(phase)
+    base = ecu.drive_pattern(_no_brake())
+    for c in sorted(refs):
+        pats = settled_patterns(rec, c)
+        rows = _rows(rec, c)[-SETTLED_CYCLES:]
+        best = refs[c][-1]
+        for stop in STOPS:
+            mean, sd = expected_energy(ecu.plants[c - 1], op, base, stop, [pats[stop]],
+                                       ecu.config.gas_ripple_rel)
+            key = "open" if stop == "opening" else "close"
+            w_meas = [getattr(cr, f"w_{key}_true") for cr in rows]
+            out[(c, stop)] = {"settled_pattern_us": pats[stop],
+                              "w_settled_expected": float(mean[0]),
+                              "settled_over_best": float(mean[0] / best.w_best[stop]),
+                              "oracle_resolution_us": float(best.resolution_us[stop]),
+                              "below_best": below_best(best.w_best[stop], float(mean[0]),
+                                                       ORACLE_TOL_REL, w_meas, float(sd[0]))}
+    return out
+
+
+def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Best]],
+          settle: dict | None = None) -> dict:
     """Per-channel and per-scenario numbers of one counted phase."""
     n = len(rec.reports)
     channels = []
@@ -226,7 +329,7 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                 "within_after_first": _stay_fraction(w, 1.1 * w_best),
                 "mean_over_best": float(np.mean(w) / np.mean(w_best)),
                 "w_over_best": [round(float(v), 4) for v in w / w_best],
-            })
+            } | (settle or {}).get((c, stop), {}))
     firsts = [c for ch in channels for c in ch["cycles_to_converge"]]
     never = sum(1 for c in firsts if c is None)
     finite = [c for c in firsts if c is not None]
@@ -259,8 +362,23 @@ def score(phase: Phase, rec: Record, table_rec: Record, refs: dict[int, list[Bes
                 stop: float(np.median([ch["mean_over_best"] for ch in channels
                                        if ch["stop"] == stop])) for stop in STOPS},
             "n_cycles": n, "n_convergence_episodes": len(firsts),
+            **(_oracle_summary(channels) if settle else {}),
             "cycles_to_converge_all": firsts, "max_cycles_to_converge": max(finite, default=None),
             "channels": channels}
+
+
+def _oracle_summary(channels: list[dict]) -> dict:
+    """Per scenario: the oracle's resolution (largest over the channels) per
+    stop, the median settled energy over W_best per stop and the fraction
+    of channels below W_best by more than the noise (noise-free and
+    measured, see :func:`settled`)."""
+    by = {s: [ch for ch in channels if ch["stop"] == s] for s in STOPS}
+    return {"oracle_resolution_us": {s: max(ch["oracle_resolution_us"] for ch in by[s])
+                                     for s in STOPS},
+            "settled_over_best": {s: float(np.median([ch["settled_over_best"] for ch in by[s]]))
+                                  for s in STOPS},
+            "below_best_fraction": {k: float(np.mean([ch["below_best"][k] for ch in channels]))
+                                    for k in ("noise_free", "measured")}}
 
 
 def _stay_fraction(w: np.ndarray, thr: np.ndarray) -> float:
@@ -287,7 +405,8 @@ def print_tables(results: dict) -> None:
                         f"1.1 W_best, energy x{red['opening']:.0f} (open) / x{red['closing']:.0f} "
                         f"(close) below no brake")
         for col in ("cyl", "stop", "to 1.1 W_best", "to 2 W_best", "to 90 %", "W_best", "W first",
-                    "W mean", "mean/best", "final/best", "x below no brake", "x below table",
+                    "W mean", "mean/best", "final/best", "settled/best", "x below no brake",
+                    "x below table",
                     "v_impact [m/s]", "rebound [um]"):
             t.add_column(col, justify="right")
         for ch in res["channels"]:
@@ -300,7 +419,7 @@ def print_tables(results: dict) -> None:
             t.add_row(str(ch["cylinder"]), ch["stop"], fmt(cyc), fmt(ch["cycles_to_2_best"]),
                       fmt(cs), f"{ch['w_best']:.1e}", f"{ch['w_first']:.1e}",
                       f"{ch['w_mean']:.1e}", f"{ch['mean_over_best']:.1f}",
-                      f"{ch['final_over_best']:.1f}",
+                      f"{ch['final_over_best']:.1f}", f"{ch.get('settled_over_best', math.nan):.2f}",
                       f"{ch['reduction_vs_no_brake']:.0f}", f"{ch['reduction_vs_table_only']:.1f}",
                       f"{ch['impact_velocity_m_s']:.3f}", f"{ch['rebound_height_m'] * 1e6:.1f}")
         con.print(t)
@@ -319,7 +438,7 @@ def make_ecus(seed: int, strategy: str = DEFAULT_STRATEGY, n_cylinders: int = 4
     return ecu, table_ecu
 
 
-def ref_key(ecu: Ecu, cylinder: int, phase: Phase, space: SearchSpace) -> str:
+def ref_key(ecu: Ecu, cylinder: int, phase: Phase, space: SearchSpace | PolishedSearch) -> str:
     """Cache key of one cylinder's references in one phase: its plant, the
     ripple, the search space and the phase's operating points (not the seed
     or the number of cylinders: the same injector has the same optimum)."""
@@ -327,7 +446,7 @@ def ref_key(ecu: Ecu, cylinder: int, phase: Phase, space: SearchSpace) -> str:
                        phase.u_V, phase.p_bar, list(phase.best_temps_C)])
 
 
-def references(ecu: Ecu, seq: list[Phase], space: SearchSpace | None = None,
+def references(ecu: Ecu, seq: list[Phase], space: SearchSpace | PolishedSearch | None = None,
                cache: Path | None = None) -> dict[str, dict[int, list[Best]]]:
     """Offline references of every counted phase (see :func:`offline_references`).
 
@@ -335,7 +454,7 @@ def references(ecu: Ecu, seq: list[Phase], space: SearchSpace | None = None,
     (:func:`ref_key`); those found there are not searched again (the dense
     searches are expensive and do not depend on the strategy), new ones are
     added."""
-    space = space or SearchSpace()
+    space = space or ORACLE_SEARCH
     store: dict = {}
     if cache is not None and cache.is_file():
         try:
@@ -358,10 +477,41 @@ def references(ecu: Ecu, seq: list[Phase], space: SearchSpace | None = None,
 
 
 def score_all(seq: list[Phase], recs: dict[str, Record], trecs: dict[str, Record],
-              refs: dict[str, dict[int, list[Best]]]) -> dict[str, dict]:
-    """:func:`score` of every counted phase, by name."""
-    return {ph.name: score(ph, recs[ph.name], trecs[ph.name], refs[ph.name])
+              refs: dict[str, dict[int, list[Best]]], ecu: Ecu | None = None
+              ) -> dict[str, dict]:
+    """:func:`score` of every counted phase, by name; with ``ecu`` (the
+    plants the records ran on) also the settled checks (:func:`settled`)."""
+    return {ph.name: score(ph, recs[ph.name], trecs[ph.name], refs[ph.name],
+                           settled(ecu, ph, recs[ph.name], refs[ph.name]) if ecu else None)
             for ph in seq if ph.counted}
+
+
+def oracle_check(scen: dict[str, dict]) -> dict:
+    """Over every scenario: the fraction of channels below W_best by more
+    than the noise (noise-free and measured; both should be 0) and the
+    oracle's coarsest resolution [us]."""
+    chans = [ch for res in scen.values() for ch in res["channels"]]
+    return {"below_best_fraction": {k: float(np.mean([ch["below_best"][k] for ch in chans]))
+                                    for k in ("noise_free", "measured")},
+            "oracle_resolution_us": max(ch["oracle_resolution_us"] for ch in chans),
+            "median_settled_over_best": float(np.median([ch["settled_over_best"]
+                                                         for ch in chans]))}
+
+
+def print_oracle_check(check: dict, polish: dict | None = None) -> None:
+    """The check line the benchmarks print."""
+    b = check["below_best_fraction"]
+    print(f"oracle check: {b['noise_free']:.1%} of the channels settle below W_best by more "
+          f"than {ORACLE_TOL_REL:.0%} (expected energy of the settled pattern), "
+          f"{b['measured']:.1%} by more than 2 standard errors (mean of the last "
+          f"{SETTLED_CYCLES} true energies); both should be 0. Oracle resolution "
+          f"{check['oracle_resolution_us']:.2f} us; median settled/best "
+          f"{check['median_settled_over_best']:.2f}", flush=True)
+    if polish:
+        n = sum(v["channels_lowered"] for v in polish.values())
+        worst = max((v["max_drop_rel"] for v in polish.values()), default=0.0)
+        print(f"  polish from the settled patterns lowered W_best on {n} channels, "
+              f"by at most {worst:.1%}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -374,6 +524,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--refs-cache", type=Path, default=None, metavar="FILE.json",
                     help="reuse / store the offline references here (they do not depend "
                          "on the strategy)")
+    ap.add_argument("--oracle", choices=sorted(ORACLES), default="polished",
+                    help="W_best: 'polished' (grids, then Nelder-Mead on the seven-point "
+                         "expectation, also from every settled pattern) or 'grid' (the "
+                         "earlier 20 / 5 / 1 us grids on the three-point rule)")
     ns = ap.parse_args(argv)
     if ns.out is not None and not ns.out.parent.is_dir():
         print(f"bench_control: cannot write {ns.out}: no directory {ns.out.parent}", file=sys.stderr)
@@ -382,14 +536,19 @@ def main(argv: list[str] | None = None) -> int:
     seq = phases(ns.quick)
     ecu, table_ecu = make_ecus(ns.seed, ns.strategy)
     print("offline references (dense search per cylinder) ...", flush=True)
-    refs = references(ecu, seq, cache=ns.refs_cache)
+    space = ORACLES[ns.oracle]
+    refs = references(ecu, seq, space, cache=ns.refs_cache)
     print(f"  done in {time.perf_counter() - t_start:.0f} s", flush=True)
     print(f"closed loop (CLOSED_LOOP_2D, strategy {ns.strategy}) ...", flush=True)
     recs = run_sequence(ecu, seq)
     print("table only (TABLE_ONLY, same seed) ...", flush=True)
     trecs = run_sequence(table_ecu, seq)
+    polish = (polish_references(ecu, seq, [recs, trecs], refs, space)
+              if isinstance(space, PolishedSearch) else None)
     results = {"seed": ns.seed, "quick": ns.quick, "strategy": ns.strategy,
-               "scenarios": score_all(seq, recs, trecs, refs)}
+               "scenarios": score_all(seq, recs, trecs, refs, ecu)}
+    results["oracle"] = oracle_check(results["scenarios"]) | {"search": ns.oracle,
+                                                             "polish": polish}
     results["n_learned"] = {c.cylinder: c.n_learned for c in ecu.controllers}
     results["runtime_s"] = time.perf_counter() - t_start
     print_tables(results)
@@ -399,9 +558,13 @@ def main(argv: list[str] | None = None) -> int:
                    "energy_reduction_vs_uncontrolled": v["energy_reduction_vs_uncontrolled"],
                    "energy_reduction_vs_table_only": v["energy_reduction_vs_table_only"],
                    "mean_over_best": v["mean_over_best"],
-                   "w_first_over_no_brake": v["w_first_over_no_brake"]}
+                   "w_first_over_no_brake": v["w_first_over_no_brake"],
+                   "settled_over_best": v["settled_over_best"],
+                   "below_best_fraction": v["below_best_fraction"],
+                   "oracle_resolution_us": v["oracle_resolution_us"]}
                for k, v in results["scenarios"].items()}
     print(json.dumps(summary, indent=1))
+    print_oracle_check(results["oracle"], polish)
     if ns.out is not None:
         try:
             ns.out.write_text(json.dumps(results, indent=1))

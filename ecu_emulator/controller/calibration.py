@@ -60,14 +60,23 @@ from .observer import motion_onset
 NO_RIPPLE: tuple[tuple[float, float], ...] = ((0.0, 1.0),)
 
 
-def ripple_quadrature(rel_rms: float) -> tuple[tuple[float, float], ...]:
-    """Three-point Gauss-Hermite rule for a normal rail-pressure ripple of
+def ripple_quadrature(rel_rms: float, n: int = 3) -> tuple[tuple[float, float], ...]:
+    """``n``-point Gauss-Hermite rule for a normal rail-pressure ripple of
     relative RMS ``rel_rms``: (relative deviation, weight) pairs; the
-    expected energy E[W(p (1 + e))] is exact for W up to fifth order in e."""
+    expected energy E[W(p (1 + e))] is exact for W a polynomial of degree
+    up to 2n - 1 in e. The default three points (+-sqrt(3) RMS, weights 1/6,
+    2/3, 1/6) are the calibration's; near a brake's cliff W grows by 100x
+    within 1 % of pressure, where three points understate the expectation by
+    up to a quarter and seven agree with a 201-point rule within about 1 %
+    (``studies.metrics``)."""
     if rel_rms <= 0:
         return NO_RIPPLE
-    a = math.sqrt(3.0) * rel_rms
-    return ((-a, 1.0 / 6.0), (0.0, 2.0 / 3.0), (a, 1.0 / 6.0))
+    if n == 3:
+        a = math.sqrt(3.0) * rel_rms
+        return ((-a, 1.0 / 6.0), (0.0, 2.0 / 3.0), (a, 1.0 / 6.0))
+    x, w = np.polynomial.hermite_e.hermegauss(int(n))
+    w = w / w.sum()
+    return tuple((float(xi * rel_rms), float(wi)) for xi, wi in zip(x, w))
 
 #: Default grid: 5 x 5 x 7 nodes over 10-16 V, 6-11 bar and -20..160 degC
 #: (~6 min on 2 cores). The temperature axis is the Eq. 14 estimate, which
