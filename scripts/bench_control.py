@@ -48,7 +48,10 @@ For each scenario and each of the eight channels (cylinder x stop):
   noise-free, the oracle's rule) and ``below_best`` (``noise_free``: that
   energy more than 1 % below W_best; ``measured``: the mean of the last 5
   true energies more than two standard errors below, the error from the
-  settled pattern's spread over the ripple); per scenario
+  settled pattern's spread over the ripple) and ``best_over_own_pattern``
+  (W_best over its own pattern's expected energy on a 15-point rule: an
+  oracle that understates what its pattern costs flatters every ratio
+  too; ``understated_fraction``: more than 3 % below); per scenario
   ``oracle_resolution_us`` (the final Nelder-Mead simplex, largest over the
   channels), ``settled_over_best`` and ``below_best_fraction``; over all
   of them ``oracle`` (both fractions should be 0). ``final_over_best`` is
@@ -96,6 +99,12 @@ from ecu_emulator.studies.metrics import (ORACLE_SEARCH, Best, PolishedSearch, b
 
 STOPS = ("opening", "closing")
 DEFAULT_OP = OperatingPoint()
+#: Ripple rule of the honesty check: W_best against its own pattern's
+#: expected energy on this many Gauss-Hermite points (a denser rule than the
+#: oracle's seven); more than :data:`UNDERSTATED_REL` below counts as an
+#: oracle that understates what its pattern costs.
+CHECK_NODES = 15
+UNDERSTATED_REL = 0.03
 #: ``--oracle`` choices: the polished oracle and the earlier grids.
 ORACLES = {"polished": ORACLE_SEARCH, "grid": SearchSpace()}
 #: Cycles at the end of a scored phase that make the "settled" state.
@@ -276,7 +285,10 @@ def settled(ecu: Ecu, phase: Phase, rec: Record, refs: dict[int, list[Best]]) ->
                                        ecu.config.gas_ripple_rel)
             key = "open" if stop == "opening" else "close"
             w_meas = [getattr(cr, f"w_{key}_true") for cr in rows]
+            own = expected_energy(ecu.plants[c - 1], op, base, stop, [best.y_best_us[stop]],
+                                  ecu.config.gas_ripple_rel, CHECK_NODES)[0][0]
             out[(c, stop)] = {"settled_pattern_us": pats[stop],
+                              "best_over_own_pattern": float(best.w_best[stop] / own),
                               "w_settled_expected": float(mean[0]),
                               "settled_over_best": float(mean[0] / best.w_best[stop]),
                               "oracle_resolution_us": float(best.resolution_us[stop]),
@@ -378,7 +390,16 @@ def _oracle_summary(channels: list[dict]) -> dict:
             "settled_over_best": {s: float(np.median([ch["settled_over_best"] for ch in by[s]]))
                                   for s in STOPS},
             "below_best_fraction": {k: float(np.mean([ch["below_best"][k] for ch in channels]))
-                                    for k in ("noise_free", "measured")}}
+                                    for k in ("noise_free", "measured")},
+            "understated_fraction": _understated(channels)}
+
+
+def _understated(channels: list[dict]) -> float:
+    """Fraction of channels whose W_best is below its own pattern's
+    expected energy (:data:`CHECK_NODES` points) by more than
+    :data:`UNDERSTATED_REL`."""
+    return float(np.mean([ch["best_over_own_pattern"] < 1.0 - UNDERSTATED_REL
+                          for ch in channels]))
 
 
 def _stay_fraction(w: np.ndarray, thr: np.ndarray) -> float:
@@ -494,6 +515,8 @@ def oracle_check(scen: dict[str, dict]) -> dict:
     return {"below_best_fraction": {k: float(np.mean([ch["below_best"][k] for ch in chans]))
                                     for k in ("noise_free", "measured")},
             "oracle_resolution_us": max(ch["oracle_resolution_us"] for ch in chans),
+            "understated_fraction": _understated(chans),
+            "min_best_over_own_pattern": min(ch["best_over_own_pattern"] for ch in chans),
             "median_settled_over_best": float(np.median([ch["settled_over_best"]
                                                          for ch in chans]))}
 
@@ -507,6 +530,9 @@ def print_oracle_check(check: dict, polish: dict | None = None) -> None:
           f"{SETTLED_CYCLES} true energies); both should be 0. Oracle resolution "
           f"{check['oracle_resolution_us']:.2f} us; median settled/best "
           f"{check['median_settled_over_best']:.2f}", flush=True)
+    print(f"  W_best below its own pattern's {CHECK_NODES}-point expected energy by more than "
+          f"{UNDERSTATED_REL:.0%}: {check['understated_fraction']:.1%} of the channels "
+          f"(lowest ratio {check['min_best_over_own_pattern']:.3f}; should be 0)", flush=True)
     if polish:
         n = sum(v["channels_lowered"] for v in polish.values())
         worst = max((v["max_drop_rel"] for v in polish.values()), default=0.0)

@@ -21,7 +21,17 @@ Per strategy (JSON ``{"default": NAME, "strategies": {NAME: {...}}}``):
 * ``fig11_within_1.1_by_6``: the paper's Fig. 11 claim (near optimal by
   the sixth measurement), the fraction of episodes within 1.1 ``W_best``
   by measurement 6;
-* ``min_reduction_vs_table_only`` and the per-scenario numbers.
+* ``min_reduction_vs_table_only`` and the per-scenario numbers;
+* ``below_best_fraction`` (``noise_free``, ``measured``) and
+  ``median_settled_over_best``: bench_control's oracle check (the
+  fraction of channels whose settled energy falls below ``W_best`` by
+  more than the noise; should be 0).
+
+``W_best`` is bench_control's oracle, polished from the settled pattern of
+every strategy and of the table alone before any strategy is scored;
+``oracle`` holds its resolution (``oracle_resolution_us``, the largest final
+Nelder-Mead simplex), what the polish from the settled patterns changed
+(``polish``) and the worst check over the strategies.
 
 ``lowest`` is the strategy with the lowest ``mean_over_best``, ``default``
 the project's (``controller.strategies.DEFAULT_STRATEGY``), with
@@ -124,12 +134,16 @@ def print_table(out: dict) -> None:
                     f"{p['cycles']} cycles per step): lowest {out['lowest']}, default "
                     f"{out['default']}{'' if out['default_within_10pct'] else ' NOT'} within 10 %")
     for col in ("strategy", "median cycles to 1.1 W_best", "mean/best (mean)", "mean/best (worst)",
-                "never converged", "within 1.1 W_best by meas. 6", "min x below table", "run [s]"):
+                "never converged", "within 1.1 W_best by meas. 6", "min x below table",
+                "settled/best", "below best (noise-free / measured)", "run [s]"):
         t.add_column(col, justify="right")
     for name, r in out["strategies"].items():
         t.add_row(name, f"{r['median_cycles_to_converge']:.1f}", f"{r['mean_over_best']:.2f}",
                   f"{r['worst_mean_over_best']:.2f}", str(r["never_converged"]),
                   f"{r['fig11_within_1.1_by_6']:.2f}", f"{r['min_reduction_vs_table_only']:.2f}",
+                  f"{r['median_settled_over_best']:.2f}",
+                  f"{r['below_best_fraction']['noise_free']:.0%} / "
+                  f"{r['below_best_fraction']['measured']:.0%}",
                   f"{r['runtime_s']:.0f}")
     Console(width=160).print(t)
 
@@ -172,14 +186,35 @@ def main(argv: list[str] | None = None) -> int:
                           "cycles": seq[0].n, "settle": seq[1].n, "warmup": not ns.no_warmup,
                           "scenarios": [ph.name for ph in seq if ph.counted]},
            "default": None, "strategies": {}}
-    all_curves = {}
+    all_curves, runs, run_s = {}, {}, {}
     for name in names:
         t1 = time.perf_counter()
         ecu = ecu0 if name == names[0] else bc.make_ecus(ns.seed, name, ns.injectors)[0]
         print(f"strategy {name} ...", flush=True)
-        scen = bc.score_all(seq, bc.run_sequence(ecu, seq, log=False), trecs, refs)
-        out["strategies"][name] = summarise(scen) | {"runtime_s": time.perf_counter() - t1}
+        runs[name] = bc.run_sequence(ecu, seq, log=False)
+        run_s[name] = time.perf_counter() - t1
+    # The oracle must be a lower bound of every strategy's settled pattern
+    # (and the table's): polished from all of them before any is scored.
+    t1 = time.perf_counter()
+    polish = bc.polish_references(ecu0, seq, [trecs, *runs.values()], refs)
+    print(f"  oracle polished from the settled patterns in {time.perf_counter() - t1:.0f} s",
+          flush=True)
+    checks = {}
+    for name in names:
+        scen = bc.score_all(seq, runs[name], trecs, refs, ecu0)
+        checks[name] = bc.oracle_check(scen)
+        out["strategies"][name] = summarise(scen) | {
+            "runtime_s": run_s[name], "below_best_fraction": checks[name]["below_best_fraction"],
+            "median_settled_over_best": checks[name]["median_settled_over_best"]}
         all_curves[name] = curves(scen)
+    out["oracle"] = {"search": "polished", "polish": polish,
+                     "oracle_resolution_us": max(c["oracle_resolution_us"] for c in checks.values()),
+                     "below_best_fraction": {k: max(c["below_best_fraction"][k]
+                                                    for c in checks.values())
+                                             for k in ("noise_free", "measured")},
+                     # W_best and its pattern do not depend on the strategy
+                     "understated_fraction": checks[names[0]]["understated_fraction"],
+                     "min_best_over_own_pattern": checks[names[0]]["min_best_over_own_pattern"]}
     strat = out["strategies"]
     out["lowest"] = min(strat, key=lambda k: strat[k]["mean_over_best"])
     out["default"] = DEFAULT_STRATEGY if DEFAULT_STRATEGY in strat else out["lowest"]
@@ -192,6 +227,14 @@ def main(argv: list[str] | None = None) -> int:
     print_table(out)
     print(f"Fig. 11 for {out['default']}: {d['fig11_within_1.1_by_6']:.0%} of the episodes "
           f"within 1.1 W_best by measurement 6")
+    o = out["oracle"]
+    bc.print_oracle_check({"below_best_fraction": o["below_best_fraction"],
+                           "oracle_resolution_us": o["oracle_resolution_us"],
+                           "understated_fraction": o["understated_fraction"],
+                           "min_best_over_own_pattern": o["min_best_over_own_pattern"],
+                           "median_settled_over_best": float(np.median(
+                               [r["median_settled_over_best"] for r in strat.values()]))},
+                          polish)
     plot(all_curves, ns.plot)
     print(f"plot {ns.plot}")
     if ns.out is not None:
