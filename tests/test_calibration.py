@@ -27,6 +27,18 @@ def test_ripple_rule_has_the_ripples_mean_and_variance():
     assert ripple_quadrature(0.0) == NO_RIPPLE
 
 
+def test_seven_point_ripple_rule_has_the_normals_moments_to_the_twelfth():
+    """The oracle's rule (studies.metrics): 7 Gauss-Hermite points integrate a
+    normal's moments exactly up to degree 13; the 3-point default is kept."""
+    rule = ripple_quadrature(0.005, 7)
+    e = np.array([x for x, _ in rule]) / 0.005
+    w = np.array([w for _, w in rule])
+    assert len(rule) == 7 and w.sum() == pytest.approx(1.0)
+    for k, m in ((1, 0.0), (2, 1.0), (4, 3.0), (6, 15.0), (8, 105.0), (12, 10395.0)):
+        assert w @ e**k == pytest.approx(m, abs=1e-9, rel=1e-9)
+    assert ripple_quadrature(0.005, 3) == ripple_quadrature(0.005)
+
+
 def test_best_achievable_under_ripple_is_an_expectation():
     """With a rail-pressure ripple the best achievable energy is the minimum
     of the expected energy: above the ripple-free minimum, which sits at a
