@@ -389,9 +389,15 @@ def _oracle_summary(channels: list[dict]) -> dict:
                                      for s in STOPS},
             "settled_over_best": {s: float(np.median([ch["settled_over_best"] for ch in by[s]]))
                                   for s in STOPS},
-            "below_best_fraction": {k: float(np.mean([ch["below_best"][k] for ch in channels]))
-                                    for k in ("noise_free", "measured")},
+            "below_best_fraction": _below_fraction(channels),
             "understated_fraction": _understated(channels)}
+
+
+def _below_fraction(channels: list[dict]) -> dict[str, float]:
+    """Fraction of channels below W_best by more than the noise, noise-free
+    and measured (:func:`settled`)."""
+    return {k: float(np.mean([ch["below_best"][k] for ch in channels]))
+            for k in ("noise_free", "measured")}
 
 
 def _understated(channels: list[dict]) -> float:
@@ -512,8 +518,7 @@ def oracle_check(scen: dict[str, dict]) -> dict:
     than the noise (noise-free and measured; both should be 0) and the
     oracle's coarsest resolution [us]."""
     chans = [ch for res in scen.values() for ch in res["channels"]]
-    return {"below_best_fraction": {k: float(np.mean([ch["below_best"][k] for ch in chans]))
-                                    for k in ("noise_free", "measured")},
+    return {"below_best_fraction": _below_fraction(chans),
             "oracle_resolution_us": max(ch["oracle_resolution_us"] for ch in chans),
             "understated_fraction": _understated(chans),
             "min_best_over_own_pattern": min(ch["best_over_own_pattern"] for ch in chans),

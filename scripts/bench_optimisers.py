@@ -227,14 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     print_table(out)
     print(f"Fig. 11 for {out['default']}: {d['fig11_within_1.1_by_6']:.0%} of the episodes "
           f"within 1.1 W_best by measurement 6")
-    o = out["oracle"]
-    bc.print_oracle_check({"below_best_fraction": o["below_best_fraction"],
-                           "oracle_resolution_us": o["oracle_resolution_us"],
-                           "understated_fraction": o["understated_fraction"],
-                           "min_best_over_own_pattern": o["min_best_over_own_pattern"],
-                           "median_settled_over_best": float(np.median(
-                               [r["median_settled_over_best"] for r in strat.values()]))},
-                          polish)
+    bc.print_oracle_check(out["oracle"] | {"median_settled_over_best": float(np.median(
+        [r["median_settled_over_best"] for r in strat.values()]))}, polish)
     plot(all_curves, ns.plot)
     print(f"plot {ns.plot}")
     if ns.out is not None:

@@ -617,7 +617,8 @@ def poorly_identified(after: ModelState, use_lift: bool, skip: Mapping[str, str]
     linear: includes 0); the held parameters' share (:func:`.fit.consider`) does not count:
     it says how far the value depends on them, not what these data fix."""
     poorly: dict[str, str] = {}
-    for name, se in (after.fit.se_data or after.fit.se_rel).items():
+    se_of = after.fit.se_data or after.fit.se_rel       # se_data: after consider()
+    for name, se in se_of.items():
         spec = after.space.specs[name]
         if spec.log and se > math.log(1.5) / 1.96:
             poorly[name] = f"95 % interval wider than x/÷1.5 (se {100 * se:.0f} %)"
@@ -626,7 +627,7 @@ def poorly_identified(after: ModelState, use_lift: bool, skip: Mapping[str, str]
     if not use_lift:
         for name in CURRENT_ONLY_WEAK:
             if name in after.fit.names and name not in poorly and name not in skip:
-                se = (after.fit.se_data or after.fit.se_rel).get(name, 0.0)
+                se = se_of.get(name, 0.0)
                 if se > 0.1:
                     poorly[name] = f"current only: standard error {100 * se:.0f} %"
     return poorly

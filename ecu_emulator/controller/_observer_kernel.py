@@ -595,6 +595,17 @@ def _rw_var(a, b):
 
 
 @njit(cache=True, error_model="numpy")
+def _dflux_di(i0, lift, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max, slope_end, r_gap_per_m,
+              g_residual, stroke):
+    """d(flux)/d(current) [Wb/A] at ``i0`` and a fixed ``lift`` (central difference, 1 mA)."""
+    h_i = 1e-3
+    return (flux_at_lift(i0 + h_i, lift, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
+                         slope_end, r_gap_per_m, g_residual, stroke)
+            - flux_at_lift(i0 - h_i, lift, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
+                           slope_end, r_gap_per_m, g_residual, stroke)) / (2 * h_i)
+
+
+@njit(cache=True, error_model="numpy")
 def lift_variance(t, phi, phi_raw, q, i, observable, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
                   phi_max, slope_end, r_gap_per_m, g_residual, stroke, r_coil, var_u, var_i,
                   a_ss, b_ss, k_end, w_ss, w_end, k_from):
@@ -618,21 +629,16 @@ def lift_variance(t, phi, phi_raw, q, i, observable, n_turns, phi_grid, theta_gr
     has_ss = b_ss > a_ss
     v_end = _rw_var(k_end, n)
     i_end = np_mean(i, k_end, n)
-    h_i = 1e-3
-    dphi_end = (flux_at_lift(i_end + h_i, 0.0, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
-                             slope_end, r_gap_per_m, g_residual, stroke)
-                - flux_at_lift(i_end - h_i, 0.0, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
-                               slope_end, r_gap_per_m, g_residual, stroke)) / (2 * h_i)
+    dphi_end = _dflux_di(i_end, 0.0, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
+                         slope_end, r_gap_per_m, g_residual, stroke)
     var_d_end = dphi_end * dphi_end * var_i / (n - k_end)
     v_ss, c_se, var_d_ss = 0.0, 0.0, 0.0
     if has_ss:
         v_ss = _rw_var(a_ss, b_ss)
         c_se = (a_ss + b_ss - 1) / 2.0
         i_ss = np_mean(i, a_ss, b_ss)
-        dphi_ss = (flux_at_lift(i_ss + h_i, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
-                                phi_max, slope_end, r_gap_per_m, g_residual, stroke)
-                   - flux_at_lift(i_ss - h_i, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv,
-                                  phi_max, slope_end, r_gap_per_m, g_residual, stroke)) / (2 * h_i)
+        dphi_ss = _dflux_di(i_ss, stroke, n_turns, phi_grid, theta_grid, theta_slopes, grid_inv, phi_max,
+                            slope_end, r_gap_per_m, g_residual, stroke)
         var_d_ss = dphi_ss * dphi_ss * var_i / (b_ss - a_ss)
     out = np.zeros(n)
     h_phi = 1e-10

@@ -71,6 +71,19 @@ def window_integral_kernel(t, y, a, b):
 
 
 @njit(cache=True, error_model="numpy")
+def _window_bounds(t, lift, stroke, t_off, to_pole, t_window, t_deadline_open, t_deadline_close,
+                   arrival_tolerance):
+    """(start, end) of the energy window: from the arrival, ``t_window`` long,
+    not past the switch-off at the pole nor past the record's end."""
+    start = window_start_kernel(t, lift, stroke, t_off, to_pole, t_deadline_open,
+                                t_deadline_close, arrival_tolerance)
+    end = start + t_window
+    if to_pole:
+        end = py_min(end, t_off)
+    return start, py_min(end, t[t.size - 1])
+
+
+@njit(cache=True, error_model="numpy")
 def bouncing_energy_kernel(t, lift_raw, stroke, t_off, to_pole, t_window, t_deadline_open,
                            t_deadline_close, arrival_tolerance):
     """W at the pole (``to_pole``) or the seat; ``t`` increasing [s], ``lift_raw`` [m]."""
@@ -83,12 +96,8 @@ def bouncing_energy_kernel(t, lift_raw, stroke, t_off, to_pole, t_window, t_dead
         lift[k] = v
         r = _distance(v, stroke, to_pole) / stroke
         y[k] = r * r
-    start = window_start_kernel(t, lift, stroke, t_off, to_pole, t_deadline_open,
+    start, end = _window_bounds(t, lift, stroke, t_off, to_pole, t_window, t_deadline_open,
                                 t_deadline_close, arrival_tolerance)
-    end = start + t_window
-    if to_pole:
-        end = py_min(end, t_off)
-    end = py_min(end, t[n - 1])
     return window_integral_kernel(t, y, start, end) / t_window
 
 
@@ -106,11 +115,7 @@ def debiased_energy_kernel(t, lift, lift_raw, var, stroke, t_off, to_pole, t_win
         r = _distance(lift_raw[k], stroke, to_pole) / stroke
         b[k] = var[k] / s2
         y[k] = r * r - b[k]
-    start = window_start_kernel(t, lift, stroke, t_off, to_pole, t_deadline_open,
+    start, end = _window_bounds(t, lift, stroke, t_off, to_pole, t_window, t_deadline_open,
                                 t_deadline_close, arrival_tolerance)
-    end = start + t_window
-    if to_pole:
-        end = py_min(end, t_off)
-    end = py_min(end, t[n - 1])
     return (window_integral_kernel(t, y, start, end) / t_window,
             window_integral_kernel(t, b, start, end) / t_window)

@@ -284,9 +284,7 @@ def best_achievable(plant: InjectorParameters, op: OperatingPoint, pattern: Driv
         nb = no_brake([plant], [op], pattern)[0]
         space = space.polish_space((lo.t_p_s - nb.lift_off_s, lo.t_b_s),
                                    (lc.t_p_s - nb.release_s, lc.t_b_s))
-        res = space.refine_s or space.fine_s
-    else:
-        res = space.refine_s or space.fine_s
+    res = space.refine_s or space.fine_s         # the last grid's step
     ro, rc = search([plant], op, pattern, space, relative=False, robust=False, ripple=ripple)
     return Best({"opening": ro.w, "closing": rc.w},
                 {"opening": ro.w_no_brake, "closing": rc.w_no_brake},
