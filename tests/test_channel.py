@@ -11,7 +11,11 @@ from hypothesis import strategies as st
 
 from ecu_emulator.controller.channel import (BaseTable, ChannelConfig, CylinderController,
                                              SafeLimits, default_table_path)
+from ecu_emulator.controller.acquisition import Acquisition
 from ecu_emulator.controller.lookup_table import LookupTable, LUTGrid
+from ecu_emulator.ecu import ScatterSpec, key_on_traces
+from ecu_emulator.plant import OperatingPoint, default_injector
+from ecu_emulator.plant.temperature import coil_temperature_C
 from ecu_emulator.ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReason,
                                     UnsafePatternError)
 
@@ -102,12 +106,27 @@ def test_shipped_table_loads_and_is_finite():
 
 # ------------------------------------------------------------ controller logic
 
+def key_on_event(plant=None, temp_C: float = OP[2]):
+    """The key-on diagnostic's record of ``plant`` (default: the nominal
+    injector) through the real plant and acquisition."""
+    plant = plant or default_injector()
+    tr = key_on_traces([plant], [OperatingPoint(OP[0], OP[1], temp_C)])[0]
+    return Acquisition(1, seed=3).sample_event(0, tr)
+
+
 def test_first_event_fires_no_brake_or_the_table_then_the_table():
-    braked = CylinderController(1, small_table(), LIMITS, OP,
-                                config=ChannelConfig(first_event_brake=True))
+    braked = CylinderController(1, small_table(), LIMITS, OP)
+    assert braked.key_on(key_on_event()) == pytest.approx(OP[2], abs=3.0)
     p0 = braked.next_pattern()
-    assert (p0.t_p_o_us, p0.t_b_o_us) == pytest.approx((1450.0, 300.0))
-    assert (p0.t_p_c_us, p0.t_b_c_us) == pytest.approx((980.0, 550.0))
+    # the table's brakes, early by the margin (the onset is predicted, not seen)
+    m_o, m_c = (m / US for m in ChannelConfig().onset_margin_s)
+    assert (p0.t_p_o_us, p0.t_b_o_us) == pytest.approx((1450.0 - m_o, 300.0), abs=0.1)
+    assert (p0.t_p_c_us, p0.t_b_c_us) == pytest.approx((980.0 - m_c, 550.0), abs=0.1)
+    # without the key-on resistance (or with first_event_brake off): no brake
+    off = CylinderController(1, small_table(), LIMITS, OP,
+                             config=ChannelConfig(first_event_brake=False))
+    off.key_on(key_on_event())
+    assert off.next_pattern().t_b_o_us == 0.0
     c = CylinderController(1, small_table(), LIMITS, OP)
     p0 = c.next_pattern()
     assert p0.t_b_o_us == 0.0 and p0.t_b_c_us == 0.0
@@ -116,6 +135,19 @@ def test_first_event_fires_no_brake_or_the_table_then_the_table():
     p1 = c.next_pattern()
     assert (p1.t_p_o_us, p1.t_b_o_us) == pytest.approx((1450.0, 300.0))
     assert (p1.t_p_c_us, p1.t_b_c_us) == pytest.approx((980.0, 550.0))
+
+
+def test_key_on_measures_a_scattered_coils_resistance():
+    """The sense-stage record gives the coil's resistance as the Eq. 14
+    equivalent temperature, off the sensor's by the resistance scatter."""
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        plant = ScatterSpec().draw(default_injector(), rng)
+        r_true = plant.coil.resistance_ohm(OP[2])
+        t_eq = coil_temperature_C(r_true, 1.0, default_injector().coil)
+        c = CylinderController(1, small_table(), LIMITS, OP)
+        assert c.key_on(key_on_event(plant)) == pytest.approx(t_eq, abs=3.0)
+        assert c.op_measured[2] == pytest.approx(t_eq, abs=3.0)
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])

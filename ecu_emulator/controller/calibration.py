@@ -464,6 +464,67 @@ def assemble_table(grid: LUTGrid, results: Sequence[NodeResult],
                                  plant_hash=h, learning_rate=1.0, max_deviation_s=None))
 
 
+#: The onset table's grid: the brake table's, with the supply axis every
+#: 0.5 V up to 14 V. The lift-off moves like 1/(U - U_pull-in) (1.58 ms at
+#: 10 V, 1.03 ms at 13.5 V); interpolated over 12-14 V it came out 9.6 us
+#: late at 13.5 V (mean over 24 injectors of the scatter), which a
+#: reinitialisation carried to 10 V twice over (scripts/bench_control.py,
+#: seed 0: first events at 10 V braked 10-30 us early). 0.5 V leaves < 2 us.
+ONSET_GRID = LUTGrid(u_supply_V=(10.0, 10.5, 11.0, 11.5, 12.0, 12.5, 13.0, 13.5, 14.0, 15.0, 16.0),
+                     p_gas_bar=DEFAULT_GRID.p_gas_bar, coil_temp_C=DEFAULT_GRID.coil_temp_C)
+
+
+def onset_table(grid: LUTGrid = ONSET_GRID, params: InjectorParameters | None = None,
+                pattern: DrivePattern = DrivePattern(), effects: Sequence[Effect] = (),
+                base: LookupTable | None = None) -> LookupTable:
+    """The nominal onsets (:class:`BaseTable`'s ``onsets``) on ``grid``: one
+    event without brakes per node; a node where the needle does not lift
+    or release in the record is extrapolated along the temperature axis
+    from the nodes below (:func:`_fill_infeasible`). With ``base`` (an
+    onset table on a coarser supply axis, e.g. the one :func:`calibrate`
+    wrote): where ``base`` differs from the plant at a node of its own (a
+    corner it extrapolated with its brake table), every node of ``grid``
+    within that cell keeps ``base``'s interpolated value, so the onsets
+    stay consistent with the brake table there."""
+    params = params or default_injector()
+    ops = [OperatingPoint(u, p, t) for u in grid.u_supply_V for p in grid.p_gas_bar
+           for t in grid.coil_temp_C]
+    res = no_brake([params] * len(ops), ops, pattern, effects)
+    onsets = np.zeros(grid.shape + (2, 2))
+    onsets[..., 0, 0] = np.reshape([r.lift_off_s for r in res], grid.shape)
+    onsets[..., 1, 0] = np.reshape([r.release_s for r in res], grid.shape)
+    feasible = np.all(np.isfinite(onsets[..., :, 0]), axis=-1)
+    onsets[~feasible] = 0.0
+    _fill_infeasible(np.zeros_like(onsets), onsets, feasible, grid.axes[2])
+    if base is not None:
+        _keep_base_corners(grid, onsets, base)
+    return LookupTable(grid, onsets, source="ecu_emulator/controller/calibration.py: motion onsets "
+                       "of default_injector without brake pulses (t_p fields; lift-off after "
+                       "switch-on, release after switch-off), onset_table on ONSET_GRID",
+                       plant_hash=parameter_hash(params), learning_rate=1.0,
+                       max_deviation_s=None)
+
+
+def _keep_base_corners(grid: LUTGrid, onsets: np.ndarray, base: LookupTable) -> None:
+    """See :func:`onset_table` (``base``); in place."""
+    bu = np.asarray(base.grid.u_supply_V)
+    for i, u in enumerate(grid.u_supply_V):
+        k = int(np.clip(np.searchsorted(bu, u), 1, bu.size - 1))
+        cell = {float(bu[k - 1]), float(bu[k])} if u not in bu else {float(u)}
+        for j, p in enumerate(grid.p_gas_bar):
+            for m, t in enumerate(grid.coil_temp_C):
+                for s, stop in enumerate(("opening", "closing")):
+                    differs = any(abs(base.lookup(uc, p, t, stop)[0] - _node(grid, onsets, uc, j, m, s))
+                                  > 1e-9 for uc in cell)
+                    if differs:
+                        onsets[i, j, m, s, 0] = base.lookup(u, p, t, stop)[0]
+
+
+def _node(grid: LUTGrid, onsets: np.ndarray, u: float, j: int, m: int, s: int) -> float:
+    """The plant's onset at supply node ``u`` of ``grid`` (a node of both grids)."""
+    return float(onsets[list(grid.u_supply_V).index(u), j, m, s, 0])
+
+
 def calibrate(grid: LUTGrid = DEFAULT_GRID, params: InjectorParameters | None = None,
               pattern: DrivePattern = DrivePattern(), space: SearchSpace = SearchSpace(),
               preload_rel: float = 0.05, useful_cut: float = 0.2,

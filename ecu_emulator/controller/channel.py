@@ -73,8 +73,10 @@ from .acquisition import SampledEvent
 from .dfp import DFPConfig, DFPState, PatternBounds, SearchMode, Vector, same_array
 from .strategies import Strategy, check_strategy, make_strategy
 from .lookup_table import LookupTable, Stop
+from ..plant.temperature import coil_temperature_C
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
-                       TemperatureObserver, TemperatureObserverConfig, motion_onset)
+                       TemperatureObserver, TemperatureObserverConfig, find_steady_state,
+                       motion_onset)
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +84,9 @@ __all__ = ["BaseTable", "ChannelConfig", "ChannelMeasurement", "CylinderControll
            "SafeLimits", "STOPS", "default_table_path"]
 
 US = 1e-6
+#: Settled window of the key-on coil diagnostic [s] (:meth:`CylinderController.key_on`):
+#: 6 ms of the sense stage's current, 600 samples (the voltage's noise / 25).
+KEY_ON_WINDOW_S = 6e-3
 
 #: The two stops of one injector: (name used by the Ecu API, table stop, energy stop).
 STOPS = (("opening", Stop.OPENING, "pole"), ("closing", Stop.CLOSING, "seat"))
@@ -229,6 +234,26 @@ class BaseTable:
         """Nominal motion onset [s] of ``stop`` at op = (U [V], p [bar], T [deg C])."""
         return float(self.onsets.lookup(*op, _table_stop(stop))[0])
 
+    def calibrated_onset_s(self, op: tuple[float, float, float], stop: str) -> float:
+        """:meth:`nominal_onset_s` in the calibrated table, before any learning [s]."""
+        return float(self.onsets.lookup_original(*op, _table_stop(stop))[0])
+
+    def onset_per_bar_s(self, op: tuple[float, float, float], stop: str,
+                        dp_bar: float = 0.5) -> float:
+        """Sensitivity of the calibrated onset of ``stop`` to the rail
+        pressure at ``op`` [s/bar] (central difference of +-``dp_bar``).
+
+        The gas force adds to the spring preload, so this is also the
+        onset's sensitivity to a cylinder's preload scatter, the part of its
+        onset offset that the coil resistance does not explain: measured
+        over 24 injectors of the scatter, the offsets from the nominal
+        plant at 10, 12 and 13.5 V scale as this sensitivity does (ratios
+        1.64 and 0.77 against 12 V for the opening, 1.00 for the closing;
+        residual < 2 us)."""
+        u, p, t = op
+        return (self.calibrated_onset_s((u, p + dp_bar, t), stop) -
+                self.calibrated_onset_s((u, p - dp_bar, t), stop)) / (2.0 * dp_bar)
+
     def base_pattern(self, op: tuple[float, float, float], stop: str,
                      onset_s: float | None = None) -> np.ndarray:
         """Absolute base pattern ``[t_p, t_b]`` [s] of ``stop`` at ``op``,
@@ -327,16 +352,41 @@ class ChannelConfig:
       (found at 10 V with a hot coil: the closing brake re-caught the
       needle for 150 cycles, W at the no-brake level).
     - ``first_event_brake``: the very first event fires the table's brakes
-      at the nominal onsets (True) instead of no brake (False, the
-      default). Measured (scripts/bench_control.py --quick, seed 0): with
-      the brakes, the opening's first event costs 5e3-3e4x W_best, 5-60x
-      the energy of no brake at all (the coil-resistance scatter moves the
-      lift-off by up to +-70 us, which puts the table's brake where it
-      stops the needle short of the pole), and the closing's is better on
-      two cylinders, worse on one; the start's mean_over_best rose from
-      21 to 650 (opening). So the first event stays a measurement of the
-      onsets; each later stop fired without a brake to see its onset is
-      logged with the reason.
+      (True, the default) when the key-on coil diagnostic
+      (:meth:`CylinderController.key_on`) has measured the coil's
+      resistance; without it, or with False, it fires no brake and the
+      event is a pure onset measurement (logged). Measured
+      (scripts/bench_control.py --quick, seed 0) before the key-on
+      diagnostic existed: braked at the nominal onsets, the opening's first
+      event cost 5-60x the energy of no brake at all (the coil-resistance
+      scatter moves the lift-off by up to +-65 us at 12 V, which puts the
+      brake past the cliff on the late side). With the resistance (the
+      Eq. 14 equivalent temperature before the first event) the lift-off
+      is predicted within +-15 us (sd 9 us over 24 injectors of the
+      scatter; the closing's release within +-15 us, sd 9 us: the
+      preload's share, which no resistance shows).
+    - ``onset_margin_s``: (opening, closing) [s]: while a stop's onset is
+      predicted, not seen (the first event after key-on; the first event
+      at an operating point this cylinder has not visited, with the offset
+      carried over), its brake fires this much EARLIER than the table's
+      position after the predicted onset. The energy landscape is
+      lopsided: measured on seed 0's injectors at 13.5 V, a brake 20-30 us
+      late costs 2-80x the energy of no brake (the cliff), one 20-30 us
+      early 0.01-0.9x. That event is not told to the optimiser (it did not
+      ask for it); the onset seen behind it makes the next event's base.
+    - ``onset_margin_rel``: at a reinitialisation to a new operating point
+      the margin is this fraction of the predicted onset's move from where
+      it was last seen, at most ``onset_margin_s`` (the calibrated table's
+      own interpolation error grows with the move: it is ~10 us too late
+      at 13.5 V, 190 us from the 12 V onset; a warm-up's small steps get a
+      margin of a few tenths of a us).
+    - ``known_point_tol``: (U [V], p [bar], T [K]): an operating point
+      within this of one where the cylinder has seen a clean onset counts
+      as known; there its learnt onset table is trusted and no margin is
+      applied. Elsewhere, on a reinitialisation, the cylinder's onset offset
+      from the calibrated table is carried over as an equivalent rail
+      pressure (:meth:`BaseTable.onset_per_bar_s`): the learnt table alone
+      carried only about a quarter of it from 12 V to 13.5 V.
     """
 
     dfp_open: DFPConfig = field(default_factory=_dfp_tuned)
@@ -354,7 +404,10 @@ class ChannelConfig:
     onset_clearance_s: float = 20e-6
     onset_probe_after: int = 3
     onset_learning: float = 0.2
-    first_event_brake: bool = False
+    first_event_brake: bool = True
+    onset_margin_s: tuple[float, float] = (15e-6, 15e-6)
+    onset_margin_rel: float = 0.06
+    known_point_tol: tuple[float, float, float] = (0.3, 0.5, 10.0)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.learn_fraction <= 1.0:
@@ -393,6 +446,8 @@ class _StopState:
     width_hold_s: float | None = None         #: the fixed width of the 1-D mode [s]
     n_unclean: int = 0                        #: events in a row without a usable onset
     probing: bool = False                     #: this cycle fires the stop without a brake
+    margin_s: float = 0.0                     #: next event's brake this much early (onset predicted)
+    margin_event: bool = False                #: this cycle fired with the margin (not told)
     n_probes: int = 0                         #: onset probes fired
 
 
@@ -437,11 +492,20 @@ class CylinderController:
         self._onset_offset: dict[str, float | None] = {"opening": None, "closing": None}
         self._onset_hist: dict[str, deque] = {"opening": deque(maxlen=5),
                                               "closing": deque(maxlen=5)}
+        # Where this cylinder has seen clean onsets (known points), and, at
+        # the last one, its expected onset [s] and that onset's offset from
+        # the calibrated table [s] with the table's pressure sensitivity
+        # [s/bar] there (what a reinitialisation carries to a new point).
+        self._visited: dict[str, deque] = {"opening": deque(maxlen=64),
+                                           "closing": deque(maxlen=64)}
+        self._seen: dict[str, tuple[float, float, float] | None] = {"opening": None,
+                                                                     "closing": None}
         self._mode = ControlMode(mode)
         self._manual: PulsePatternUs | None = None
         self._frozen = False              # safe state: optimisers frozen, table only
         self._last_pattern: PulsePatternUs | None = None
         self._n_events = 0                # events measured so far
+        self._keyed_on = False            # the key-on coil diagnostic gave the resistance
         self._asked = False               # this cycle's pattern came from the optimisers
         self._stops: dict[str, _StopState] = {}
         for name, _, _ in STOPS:
@@ -524,21 +588,21 @@ class CylinderController:
         if self._manual is not None and not self._frozen:
             pat = self._manual
         elif self._mode is ControlMode.OFF or (self._n_events == 0 and
-                                                 not self.config.first_event_brake):
+                                                 self._unbraked_first_event() is not None):
             # No brake pulse (OFF, or a first event kept as a pure onset
             # measurement, see ChannelConfig.first_event_brake).
             if self._n_events == 0 and self._mode is not ControlMode.OFF:
                 log.info("cyl%d: first event fired without brakes to observe the motion "
-                         "onsets (no onset seen yet; a brake from the nominal onset can stop "
-                         "the needle short of the pole)", self.cylinder)
+                         "onsets (%s)", self.cylinder, self._unbraked_first_event())
             pat = PulsePatternUs(self.limits.t_p_o[0] / US, 0.0, self.limits.t_p_c[0] / US, 0.0)
         elif self._n_events == 0:
-            # The table's brakes at the nominal onsets: the onsets are seen
-            # behind them (see ChannelConfig.first_event_brake).
-            pat = _pattern_us(self._table_start("opening"), self._table_start("closing"))
+            # The table's brakes after the onsets predicted from the key-on
+            # resistance, early by the margin: the onsets are seen behind
+            # them (see ChannelConfig.first_event_brake).
+            pat = self._with_margins(self._table_start("opening"), self._table_start("closing"))
         elif self._frozen or self._mode is ControlMode.TABLE_ONLY:
             yo, yc = self._table_start("opening"), self._table_start("closing")
-            pat = self._onset_probes(_pattern_us(yo, yc))
+            pat = self._onset_probes(self._with_margins(yo, yc))
         else:
             # Eqs. 17-18: t = t_b(table, now) + dt(optimiser).
             do = self._stops["opening"].opt.ask()
@@ -551,12 +615,33 @@ class CylinderController:
                 # stays where it was when the mode began.
                 yo[1] = self._hold_width("opening", yo[1])
                 yc[1] = self._hold_width("closing", yc[1])
-            pat = self._onset_probes(_pattern_us(yo, yc))
+            pat = self._onset_probes(self._with_margins(yo, yc))
             self._asked = True
         pat = self._clip_pattern(pat)
         self.limits.check(pat)           # never fire outside the box
         self._last_pattern = pat
         return pat
+
+    def _unbraked_first_event(self) -> str | None:
+        """Why the first event must fire without brakes, or None when it is
+        braked (see ChannelConfig.first_event_brake)."""
+        if not self.config.first_event_brake:
+            return "ChannelConfig.first_event_brake is off"
+        if not self._keyed_on:
+            return ("no key-on coil diagnostic: without the coil's resistance the onset is "
+                    "off by up to +-65 us, and a brake that late hits the cliff")
+        return None
+
+    def _with_margins(self, yo: Vector, yc: Vector) -> PulsePatternUs:
+        """The pattern ``yo``, ``yc`` [s] with each stop whose onset is only
+        predicted (``margin_s`` > 0) braked that much earlier; such a stop's
+        energy is not told to its optimiser (see ChannelConfig.onset_margin_s)."""
+        y = {"opening": np.array(yo, float), "closing": np.array(yc, float)}
+        for name, st in self._stops.items():
+            st.margin_event = st.margin_s > 0.0
+            if st.margin_event:
+                y[name][0] -= st.margin_s
+        return _pattern_us(y["opening"], y["closing"])
 
     def _onset_probes(self, pat: PulsePatternUs) -> PulsePatternUs:
         """``pat`` without the brake of each stop whose onset has not been
@@ -587,6 +672,33 @@ class CylinderController:
         return _pattern_us(yo, yc)
 
     # ------------------------------------------------------------ measure
+
+    def key_on(self, event: SampledEvent) -> float | None:
+        """Key-on coil diagnostic, before the first injection: ``event`` is
+        a record of the coil driven by the sense stage alone (a current of
+        ~80 mA, far below pull-in: the needle does not move), long enough
+        for the current to settle (10 ms: the L/R time constant is ~0.4 ms).
+        Its pre-trigger samples start the auto-zero; the settled coil
+        voltage over current gives the coil's resistance, as the Eq. 14
+        equivalent temperature (``KEY_ON_WINDOW_S`` of it, a longer average
+        than an injection's), which the first event's onsets are predicted
+        from. Returns that temperature [deg C], or None (nothing changed;
+        the first event then fires without brakes) when the current did not
+        settle."""
+        ev = self.autozero.apply(event)
+        ss = find_steady_state(ev, KEY_ON_WINDOW_S, self.config.temperature.t_guard_s,
+                               self.config.temperature.max_rel_change)
+        if ss is None or not ss.i_A > 0:
+            log.warning("cyl%d: key-on coil diagnostic: no settled current; the first event "
+                        "fires without brakes", self.cylinder)
+            return None
+        theta = coil_temperature_C(ss.u_coil_V, ss.i_A, self.nominal.coil)      # Eq. 14
+        self.temperature.seed(theta)
+        self._op = (self._op[0], self._op[1], self.temperature.estimate_C)
+        self._keyed_on = True
+        for k, st in enumerate(self._stops.values()):
+            st.margin_s = self.config.onset_margin_s[k]
+        return theta
 
     def observe_operating_point(self, u_supply_V: float, p_gas_bar: float) -> None:
         """A reading of supply [V] and rail pressure [bar] between events
@@ -622,6 +734,8 @@ class CylinderController:
                            None if pat is None or pat.t_b_o_us <= 0 else pat.t_p_o_us * US)
         self._update_onset("closing", onset.release_s,
                            None if pat is None or pat.t_b_c_us <= 0 else pat.t_p_c_us * US)
+        for st in self._stops.values():
+            st.margin_s = 0.0          # one event: its onset (or the probes) take over
         self.tell_energies(w_o, w_c)
         return ChannelMeasurement(w_o, w_c, t_est, u_meas, onset, rec)
 
@@ -641,7 +755,7 @@ class CylinderController:
         elif self._optimising() and self._asked:
             for name, w in (("opening", w_open), ("closing", w_close)):
                 st = self._stops[name]
-                if st.probing:
+                if st.probing or st.margin_event:
                     # not the asked pattern: the optimiser asks it again
                     continue
                 best_before = st.opt.best_W
@@ -680,6 +794,47 @@ class CylinderController:
             hist.extend(shifted)
         hist.append(value - nominal)
         self._onset_offset[stop] = float(statistics.median(hist))   # = np.median, cheaper
+        self._remember_point(stop)
+
+    def _remember_point(self, stop: str) -> None:
+        """After a clean onset: the operating point is known, and the
+        expected onset's offset from the calibrated table is what a move to
+        a new point carries (see ChannelConfig.known_point_tol)."""
+        op = self._op
+        on = self.onset_s(stop)
+        self._seen[stop] = (on, on - self.table.calibrated_onset_s(op, stop),
+                            self.table.onset_per_bar_s(op, stop))
+        visited = self._visited[stop]
+        half = tuple(0.5 * t for t in self.config.known_point_tol)
+        if not any(_near(v, op, half) for v in reversed(visited)):
+            visited.append(op)
+
+    def _known_point(self, stop: str) -> bool:
+        """True when this cylinder has seen a clean onset of ``stop`` near
+        the measured operating point."""
+        tol = self.config.known_point_tol
+        return any(_near(v, self._op, tol) for v in self._visited[stop])
+
+    def _carry_onset(self, stop: str) -> None:
+        """At a reinitialisation to a point not known: expect the onset at
+        the calibrated table plus the offset seen at the last clean point,
+        scaled by the table's pressure sensitivity there and here (the
+        offset is mostly the preload's, which acts as a rail-pressure
+        offset, :meth:`BaseTable.onset_per_bar_s`); the next event brakes
+        early by a margin (ChannelConfig.onset_margin_rel)."""
+        seen = self._seen[stop]
+        if seen is None or self._known_point(stop):
+            return
+        on_seen, dev_s, per_bar_seen = seen
+        per_bar = self.table.onset_per_bar_s(self._op, stop)
+        ratio = per_bar / per_bar_seen if abs(per_bar_seen) > 1e-6 else 1.0
+        if not 0.25 <= ratio <= 4.0:
+            ratio = 1.0                    # a sign change or a clamped edge: no scaling
+        expected = self.table.calibrated_onset_s(self._op, stop) + dev_s * ratio
+        self._onset_offset[stop] = expected - self.table.nominal_onset_s(self._op, stop)
+        k = 0 if stop == "opening" else 1
+        self._stops[stop].margin_s = min(self.config.onset_margin_s[k],
+                                         self.config.onset_margin_rel * abs(expected - on_seen))
 
     def _after_tell(self, st: _StopState, w: float) -> None:
         """Cliff fence, learning on each new convergence; the DFP's own
@@ -785,6 +940,7 @@ class CylinderController:
             # old values would move the base by that much over the next
             # three cycles, in the middle of the first gradient's probes.
             self._onset_hist[name].clear()
+            self._carry_onset(name)
             st.reason = ReinitReason(reason)
             st.n_converged_seen = st.opt.n_converged
             st.n_reinit_seen = st.opt.n_reinit
@@ -898,6 +1054,13 @@ class CylinderController:
     def reinit_reason(self, stop: str) -> ReinitReason:
         """Reason of the last (re)initialisation of ``stop``."""
         return self._stops[stop].reason
+
+
+def _near(a: tuple[float, float, float], b: tuple[float, float, float],
+          tol: tuple[float, float, float]) -> bool:
+    """Operating points ``a`` and ``b`` within ``tol`` in every coordinate."""
+    return (abs(a[0] - b[0]) <= tol[0] and abs(a[1] - b[1]) <= tol[1] and
+            abs(a[2] - b[2]) <= tol[2])
 
 
 def _pattern_us(yo: Vector, yc: Vector) -> PulsePatternUs:

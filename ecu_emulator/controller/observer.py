@@ -364,6 +364,12 @@ class TemperatureObserver:
         self._estimate = float(initial_C)
         self.n_updates = 0
 
+    def seed(self, theta_C: float) -> None:
+        """Start from a measured value [deg C] (the key-on coil diagnostic,
+        without ``bias_C``): the next event's value is averaged with it."""
+        self._estimate = float(theta_C)
+        self.n_updates = 1
+
     def update(self, event: SampledEvent) -> float | None:
         """Update from one event; returns this event's raw Eq. 14 value
         [deg C] or None when the current had not settled (estimate kept)."""
