@@ -10,6 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ecu_emulator.ecu import Ecu, EcuConfig, ScatterSpec
+from ecu_emulator.plant import simulate_batch
+from ecu_emulator.plant.temperature import coil_temperature_C
 from ecu_emulator.ecu_types import (ControlMode, CycleReport, OperatingPointCommand,
                                     OptimiserState, PulsePatternUs, ReinitReason,
                                     UnsafePatternError)
@@ -25,8 +27,10 @@ def cyl(report: CycleReport, c: int):
 
 @pytest.fixture(scope="module")
 def warm():
-    """An ECU after 30 cycles at the default operating point (shared, read-only use)."""
-    ecu = Ecu(seed=3)
+    """An ECU after 30 cycles at the default operating point (shared,
+    read-only use), without the key-on diagnostic: its first event fires no
+    brake, the reference the reduction is measured against."""
+    ecu = Ecu(EcuConfig(key_on_diagnostic=False), seed=3)
     reports = run(ecu, 30)
     return ecu, reports
 
@@ -42,6 +46,55 @@ def test_cycle_structure_firing_order_and_period(warm):
     first = reports[0]
     assert all(cr.pattern.t_b_o_us == 0 and cr.pattern.t_b_c_us == 0 for cr in first.cylinders)
     assert any("startup" in d for d in first.decisions)
+
+
+def no_brake_energies(ecu: Ecu, c: int) -> tuple[float, float]:
+    """True (Eq. 15) energies of cylinder ``c`` without brakes at its true
+    operating point (opening, closing)."""
+    op = ecu.true_operating_point(c)
+    tr = simulate_batch([ecu.plants[c - 1]], [op],
+                        [ecu.drive_pattern(PulsePatternUs(0.0, 0.0, 0.0, 0.0))])[0]
+    s = tr.summary(ecu.controller(c).config.window)
+    return s.w_pole, s.w_seat
+
+
+def first_event_ratios(ecu: Ecu) -> np.ndarray:
+    """One cycle; per cylinder and stop its true energy over no brake's
+    (and every stop fired a brake)."""
+    nb = {c: no_brake_energies(ecu, c) for c in range(1, ecu.n_cylinders + 1)}
+    r = ecu.step()
+    out = []
+    for cr in r.cylinders:
+        assert cr.pattern.t_b_o_us > 0 and cr.pattern.t_b_c_us > 0
+        out.append((cr.w_open_true / nb[cr.cylinder][0], cr.w_close_true / nb[cr.cylinder][1]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("seed", [4, 7])
+def test_first_event_at_a_new_point_is_braked_below_no_brake(seed):
+    """On scattered injectors the first event after key-on and the first
+    after a 12 -> 13.5 V step are braked from the predicted onsets and cost
+    less than no brake on every stop (before: the start fired no brake, and
+    the step's first opening cost 1.6x no brake on average, seed 0)."""
+    ecu = Ecu(seed=seed)
+    assert all(t is not None for t in ecu.key_on_temps_C)
+    start = first_event_ratios(ecu)
+    assert np.all(start < 1.0) and np.mean(start) < 0.3
+    run(ecu, 24)
+    ecu.set_operating_point(OperatingPointCommand(u_supply_V=13.5))
+    step = first_event_ratios(ecu)
+    assert np.all(step < 1.0) and np.mean(step) < 0.1
+
+
+def test_key_on_gives_each_coils_resistance():
+    """The key-on diagnostic's equivalent temperatures follow each coil's
+    true resistance (a +-10 % scatter is +-25 K), not the sensor."""
+    ecu = Ecu(seed=4)
+    coil = ecu.controllers[0].nominal.coil
+    for i, t in enumerate(ecu.key_on_temps_C):
+        r = ecu.plants[i].coil.resistance_ohm(ecu.true_operating_point(i + 1).coil_temp_C)
+        assert t == pytest.approx(coil_temperature_C(r, 1.0, coil), abs=3.0)
+    assert Ecu(EcuConfig(key_on_diagnostic=False), seed=4).key_on_temps_C == (None,) * 4
 
 
 def test_scatter_is_seeded():

@@ -372,14 +372,22 @@ class ChannelConfig:
       position after the predicted onset. The energy landscape is
       lopsided: measured on seed 0's injectors at 13.5 V, a brake 20-30 us
       late costs 2-80x the energy of no brake (the cliff), one 20-30 us
-      early 0.01-0.9x. That event is not told to the optimiser (it did not
-      ask for it); the onset seen behind it makes the next event's base.
-    - ``onset_margin_rel``: at a reinitialisation to a new operating point
-      the margin is this fraction of the predicted onset's move from where
-      it was last seen, at most ``onset_margin_s`` (the calibrated table's
-      own interpolation error grows with the move: it is ~10 us too late
-      at 13.5 V, 190 us from the 12 V onset; a warm-up's small steps get a
-      margin of a few tenths of a us).
+      early 0.01-0.9x (at 10 V both sides are steep). That event is not
+      told to the optimiser (it did not ask for it); the onset seen behind
+      it makes the next event's base. 15 us after key-on, measured
+      (scripts/bench_control.py --quick, seed 0, start, w_first/W_no_brake
+      opening/closing): 0.86/0.31 without a margin, 0.31/0.035 with 5 us,
+      0.10/0.016 with 15 us (the key-on prediction's sd is 9 us).
+    - ``onset_margin_rel``: at a reinitialisation to a point not known,
+      the margin is this fraction of the carried onset's move from where it
+      was last seen, at most ``onset_margin_s``. 0 by default, measured
+      (scripts/bench_control.py --quick, seed 0, the first event at 10 V
+      after 13.5 V, w_first/W_no_brake of the opening): 0.05 without a
+      margin, 0.10 with 5 us, 0.50 with 15 us. With the onset table on
+      0.5 V steps the carried onset is within ~2 us (at 10 V the landscape
+      is steep on both sides, so a margin there only costs); a table with
+      a known interpolation error would set it (0.06 of the move covered
+      the old table's 10 us at 13.5 V).
     - ``known_point_tol``: (U [V], p [bar], T [K]): an operating point
       within this of one where the cylinder has seen a clean onset counts
       as known; there its learnt onset table is trusted and no margin is
@@ -406,7 +414,7 @@ class ChannelConfig:
     onset_learning: float = 0.2
     first_event_brake: bool = True
     onset_margin_s: tuple[float, float] = (15e-6, 15e-6)
-    onset_margin_rel: float = 0.06
+    onset_margin_rel: float = 0.0
     known_point_tol: tuple[float, float, float] = (0.3, 0.5, 10.0)
 
     def __post_init__(self) -> None:
