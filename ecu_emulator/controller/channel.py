@@ -34,10 +34,15 @@ at the nominal onset (at the measured operating point, with the Eq. 14
 temperature, which also absorbs a coil's resistance scatter) plus this
 cylinder's own offset, learnt from the onsets its position observer sees in
 "clean" events (no brake pulse of that stop before the onset, so the brake
-did not move it). The first event after an operating-point change runs with
-the old pattern, whose brake may come before the new onset; the offset
-carries over instead. The optimisers themselves work in absolute times
-(Eqs. 17-18).
+did not move it). Before any event is seen, the key-on coil diagnostic
+(:meth:`CylinderController.key_on`) gives the coil's resistance, so the very
+first event is braked from the onsets predicted at its equivalent
+temperature, early by a margin (the energy landscape's cliff is on the late
+side). At an operating point the cylinder has not visited, its offset from
+the calibrated onsets is carried over as an equivalent rail pressure (the
+preload scatter acts as one, :meth:`BaseTable.onset_per_bar_s`); where it has
+seen clean onsets, its learnt onset table is trusted. The optimisers
+themselves work in absolute times (Eqs. 17-18).
 
 Robustness (the energy landscape has a cliff next to its minimum: a brake a
 few us too late or too long lets the needle hit at full speed or fall
@@ -69,11 +74,11 @@ from ..ecu_types import (ControlMode, OptimiserState, PulsePatternUs, ReinitReas
 from ..plant.energy import EnergyWindow
 from ..plant._numpy_exact import np_mean
 from ..plant.parameters import InjectorParameters, default_injector
+from ..plant.temperature import coil_temperature_C
 from .acquisition import SampledEvent
 from .dfp import DFPConfig, DFPState, PatternBounds, SearchMode, Vector, same_array
 from .strategies import Strategy, check_strategy, make_strategy
 from .lookup_table import LookupTable, Stop
-from ..plant.temperature import coil_temperature_C
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
                        TemperatureObserver, TemperatureObserverConfig, find_steady_state,
                        motion_onset)
