@@ -118,10 +118,12 @@ def test_first_event_fires_no_brake_or_the_table_then_the_table():
     braked = CylinderController(1, small_table(), LIMITS, OP)
     assert braked.key_on(key_on_event()) == pytest.approx(OP[2], abs=3.0)
     p0 = braked.next_pattern()
-    # the table's brakes, early by the margin (the onset is predicted, not seen)
-    m_o, m_c = (m / US for m in ChannelConfig().onset_margin_s)
-    assert (p0.t_p_o_us, p0.t_b_o_us) == pytest.approx((1450.0 - m_o, 300.0), abs=0.1)
-    assert (p0.t_p_c_us, p0.t_b_c_us) == pytest.approx((980.0 - m_c, 550.0), abs=0.1)
+    # the table's brakes, early by the margin and shorter (the onset is predicted, not seen)
+    cfg = ChannelConfig()
+    m_o, m_c = (m / US for m in cfg.onset_margin_s)
+    f = cfg.onset_width_factor
+    assert (p0.t_p_o_us, p0.t_b_o_us) == pytest.approx((1450.0 - m_o, 300.0 * f), abs=0.1)
+    assert (p0.t_p_c_us, p0.t_b_c_us) == pytest.approx((980.0 - m_c, 550.0 * f), abs=0.1)
     # without the key-on resistance (or with first_event_brake off): no brake
     off = CylinderController(1, small_table(), LIMITS, OP,
                              config=ChannelConfig(first_event_brake=False))

@@ -383,6 +383,15 @@ class ChannelConfig:
       (scripts/bench_control.py --quick, seed 0, start, w_first/W_no_brake
       opening/closing): 0.86/0.31 without a margin, 0.31/0.035 with 5 us,
       0.10/0.016 with 15 us (the key-on prediction's sd is 9 us).
+    - ``onset_width_factor``: with the margin, the brake's width is this
+      fraction of the table's: a shorter brake is much less sensitive to
+      where it lands. Measured (12 injectors of seeds 0-2, no noise, W over
+      W_no_brake at its worst over the injectors, for a brake placement
+      error e of -30..+30 us): full width, 15 us early: up to 21 (e = -30)
+      and 3 (e = +30) at 12 V; 0.7 of the width, 15 us early: at most 0.51
+      for e in -30..+25 us at 12 V, 0.56 at 13.5 V, 0.82 at 10 V (1.17 at
+      e = -30); at e = 0 it costs 0.03 / 0.04 / 0.13 of W_no_brake. The
+      key-on prediction is within -10..+22 us on seeds 0-2.
     - ``onset_margin_rel``: at a reinitialisation to a point not known,
       the margin is this fraction of the carried onset's move from where it
       was last seen, at most ``onset_margin_s``. 0 by default, measured
@@ -420,6 +429,7 @@ class ChannelConfig:
     first_event_brake: bool = True
     onset_margin_s: tuple[float, float] = (15e-6, 15e-6)
     onset_margin_rel: float = 0.0
+    onset_width_factor: float = 0.7
     known_point_tol: tuple[float, float, float] = (0.3, 0.5, 10.0)
 
     def __post_init__(self) -> None:
@@ -647,13 +657,15 @@ class CylinderController:
 
     def _with_margins(self, yo: Vector, yc: Vector) -> PulsePatternUs:
         """The pattern ``yo``, ``yc`` [s] with each stop whose onset is only
-        predicted (``margin_s`` > 0) braked that much earlier; such a stop's
-        energy is not told to its optimiser (see ChannelConfig.onset_margin_s)."""
+        predicted (``margin_s`` > 0) braked that much earlier and shorter
+        (``onset_width_factor``); such a stop's energy is not told to its
+        optimiser (see ChannelConfig.onset_margin_s)."""
         y = {"opening": np.array(yo, float), "closing": np.array(yc, float)}
         for name, st in self._stops.items():
             st.margin_event = st.margin_s > 0.0
             if st.margin_event:
                 y[name][0] -= st.margin_s
+                y[name][1] *= self.config.onset_width_factor
         return _pattern_us(y["opening"], y["closing"])
 
     def _onset_probes(self, pat: PulsePatternUs) -> PulsePatternUs:
