@@ -830,7 +830,8 @@ class CylinderController:
         self._seen[stop] = (on, on - self.table.calibrated_onset_s(op, stop),
                             self.table.onset_per_bar_s(op, stop))
         visited = self._visited[stop]
-        half = tuple(0.5 * t for t in self.config.known_point_tol)
+        tol = self.config.known_point_tol
+        half = (0.5 * tol[0], 0.5 * tol[1], 0.5 * tol[2])
         if not any(_near(v, op, half) for v in reversed(visited)):
             visited.append(op)
 
