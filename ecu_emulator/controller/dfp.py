@@ -420,6 +420,12 @@ class DFPConfig:
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     fd_adaptive: bool = True
     fd_step_range: tuple[float, float] = (0.5, 2.0)
+    fd_up_fraction: tuple[float, float] = (1.0, 1.0)
+    up_fraction: tuple[float, float] = (1.0, 1.0)
+    stop_without_gain: bool = False
+    noise_rel: float = 0.0
+    accept_sigmas: float = 0.0
+    hold_confirm: bool = True
 
     def __post_init__(self) -> None:
         if len(self.scale_s) != 2 or min(self.scale_s) <= 0:
@@ -965,7 +971,7 @@ class DFPOptimiser:
             elif not self._is_spike(W):
                 a = self._cfg.best_smoothing
                 self._best_f = (1.0 - a) * self._best_f + a * W
-        elif W < self._best_f or not math.isfinite(self._best_f):
+        elif self._gains(W):
             self._best_z = z.copy()
             self._best_f = W
 
@@ -1009,7 +1015,7 @@ class DFPOptimiser:
         probes: list[_Probe] = []
         for i in self._active():
             h = float(self._fd_h[i])
-            up = min(h, self._hi[i] - self._z[i])
+            up = min(h * self._cfg.fd_up_fraction[i], self._hi[i] - self._z[i])
             dn = min(h, self._z[i] - self._lo[i])
             # A recheck always uses central differences: a forward gradient's
             # h/2 W'' bias would restart a converged optimiser for nothing.
@@ -1022,6 +1028,7 @@ class DFPOptimiser:
                 probes.append(_Probe(i, -dn))
         self._probes = probes
         self._probe_repeated = False
+        self._base_repeated = False
         self._upgraded = False
         self._confirm_old: tuple[np.ndarray, float] | None = None
         if self._f is None:
@@ -1041,6 +1048,12 @@ class DFPOptimiser:
 
     def _tell_gradient(self, req: _Request, W: float) -> None:
         if req.kind is _Kind.BASE:
+            if self._base_repeated and all(pr.value is not None for pr in self._probes):
+                # the re-measure of an outlying base (see _base_outlier)
+                self._record_best(req.z, W, force=same_array(req.z, self._best_z))
+                self._f = W
+                self._finish_gradient()
+                return
             if self._after_takeback:
                 # Back at the best point: a second high reading there is a real
                 # level change (operating point moved), not a spike.
@@ -1122,7 +1135,8 @@ class DFPOptimiser:
         est = 0.0
         if len(self._noise_diffs) >= 5:
             est = _median(self._noise_diffs) / (0.6745 * math.sqrt(2.0))
-        return max(self._cfg.noise_sigma, est)
+        rel = self._cfg.noise_rel * self._best_f if math.isfinite(self._best_f) else 0.0
+        return max(self._cfg.noise_sigma, est, rel)
 
     def _small_gradient(self, g: np.ndarray, factor: float = 1.0) -> bool:
         """Termination test of step 2: |grad| < epsilon (scaled by
@@ -1142,7 +1156,24 @@ class DFPOptimiser:
         per = math.sqrt(n_act / 2.0) if central else math.sqrt(2.0 * n_act)
         return sigma > 0 and gn < cfg.noise_sigmas * sigma * per / h
 
+    def _base_outlier(self) -> bool:
+        """The base reading is a spike against every one of its probes (the
+        first event after an operating-point change fired before the new
+        onsets were known, a misfire): a gradient from it points anywhere
+        and its slope flings the line search to ``max_step``. Measured once
+        more (once per gradient), the second reading replaces it."""
+        if self._base_repeated or not self._probes:
+            return False
+        low = max(_measured(pr) for pr in self._probes)
+        f0 = self._f_base
+        return f0 > self._cfg.spike_factor * low and f0 > self._spike_floor()
+
     def _finish_gradient(self) -> None:
+        if self._base_outlier():
+            self._base_repeated = True
+            self.n_probe_repeats += 1
+            self._req = _Request(self._z.copy(), _Kind.BASE)
+            return
         g = self._gradient_from_probes()
         if self._confirm_old is not None:
             g_old, f_old = self._confirm_old
@@ -1224,7 +1255,8 @@ class DFPOptimiser:
         lam_max = self._cfg.max_step / dn
         for i in range(2):
             if d[i] > 0:
-                lam_max = min(lam_max, (self._hi[i] - self._z[i]) / d[i])
+                lam_max = min(lam_max, (self._hi[i] - self._z[i]) / d[i],
+                              self._cfg.up_fraction[i] * self._cfg.max_step / d[i])
             elif d[i] < 0:
                 lam_max = min(lam_max, (self._lo[i] - self._z[i]) / d[i])
         self._d = d
@@ -1283,6 +1315,11 @@ class DFPOptimiser:
             self._enter_hold()
             return
         lam_b, f_b = ls.best_measured()
+        if self._cfg.stop_without_gain and not self._gains(f_b):
+            # No trial beat the incumbent by more than the noise: what the
+            # search could still find is not worth its probes here.
+            self._enter_hold()
+            return
         self._ls_best = (self._clip(self._z + lam_b * self._d), f_b) if lam_b > 0 else None
         z_new = self._clip(self._z + ls.lam_star * self._d)
         self._iteration += 1
@@ -1304,6 +1341,12 @@ class DFPOptimiser:
                 self._enter_hold()
                 return
         self._start_gradient(DFPState.GRADIENT)
+
+    def _gains(self, W: float) -> bool:
+        """``W`` beats the incumbent (the best point, at first the start
+        pattern) by more than ``accept_sigmas`` noise standard deviations."""
+        return (not math.isfinite(self._best_f) or
+                W < self._best_f - self._cfg.accept_sigmas * self.noise_estimate())
 
     def _upgrade_to_central(self) -> bool:
         """Forward differences carry a bias h/2 W'' that can point the
@@ -1402,7 +1445,7 @@ class DFPOptimiser:
                 # the held point's energy; the smoothed best may still carry
                 # the reading the convergence was judged on.
                 self._best_f = self._monitor.level()
-                if not drift and not self._hold_confirmed:
+                if not drift and not self._hold_confirmed and cfg.hold_confirm:
                     # One central-gradient check per convergence, against the
                     # level the hold just learnt: a convergence judged on a
                     # spiked or lucky reading is caught here, once.
