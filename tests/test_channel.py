@@ -158,7 +158,8 @@ def test_one_d_mode_holds_the_width():
         p = c.next_pattern()
         widths.add(round(p.t_b_o_us, 6))
         positions.add(round(p.t_p_o_us, 6))
-        c.tell_energies(1e-4 * (1 + ((p.t_p_o_us - 1430.0) / 20.0) ** 2), 1e-4)
+        # a bowl 10 us wide: a 20 us error is well above the 15 % noise prior
+        c.tell_energies(1e-4 * (1 + ((p.t_p_o_us - 1430.0) / 10.0) ** 2), 1e-4)
     assert len(widths) == 1 and len(positions) > 3
     assert c.state("opening") in (OptimiserState.ONE_D, OptimiserState.CONVERGED)
 
@@ -209,10 +210,12 @@ def test_converged_pattern_is_learnt_into_the_table():
     learnt = c.table.base_pattern(OP, "opening")
     assert abs(learnt[0] / US - 1430.0) < abs(1450.0 - 1430.0)
     # the base moved under the optimiser's offsets; the held pattern is still
-    # the best one fired, not base_new + old offset
+    # a pattern fired (the incumbent: the lowest within the noise margin,
+    # noise_rel 0.15 x accept_sigmas 1), not base_new + old offset
     held = c.next_pattern()
-    _, tp_best, tb_best = min(fired)
-    assert (held.t_p_o_us, held.t_b_o_us) == pytest.approx((tp_best, tb_best), abs=1e-6)
+    w_held = [w for w, tp, tb in fired
+              if (tp, tb) == pytest.approx((held.t_p_o_us, held.t_b_o_us), abs=1e-6)]
+    assert w_held and min(w_held) <= min(fired)[0] / (1.0 - 0.15)
 
 
 def test_expected_onset_follows_a_new_operating_point_from_its_first_event():

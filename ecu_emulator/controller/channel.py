@@ -277,7 +277,7 @@ def _dfp_tuned() -> DFPConfig:
       (the table's typical energy; the W noise is ~1e-5).
     """
     return DFPConfig(scale_s=(5e-6, 15e-6), initial_step=1.0, max_step=3.0, spike_floor=1e-4,
-                     fd_up_fraction=(0.5, 1.0), up_fraction=(0.5, 1.0), noise_rel=0.3,
+                     fd_up_fraction=(0.5, 1.0), up_fraction=(0.5, 1.0), noise_rel=0.15,
                      accept_sigmas=1.0, hold_confirm=False)
 
 
