@@ -210,12 +210,15 @@ def test_converged_pattern_is_learnt_into_the_table():
     learnt = c.table.base_pattern(OP, "opening")
     assert abs(learnt[0] / US - 1430.0) < abs(1450.0 - 1430.0)
     # the base moved under the optimiser's offsets; the held pattern is still
-    # a pattern fired (the incumbent: the lowest within the noise margin,
-    # noise_rel 0.15 x accept_sigmas 1), not base_new + old offset
+    # the best pattern fired (the incumbent: the lowest within the noise
+    # margin, noise_rel x accept_sigmas) moved by the hold offset, not
+    # base_new + old offset
+    cfg = c.config.dfp_open
     held = c.next_pattern()
+    off_us = cfg.hold_offset[0] * cfg.scale_s[0] / US
     w_held = [w for w, tp, tb in fired
-              if (tp, tb) == pytest.approx((held.t_p_o_us, held.t_b_o_us), abs=1e-6)]
-    assert w_held and min(w_held) <= min(fired)[0] / (1.0 - 0.15)
+              if (tp + off_us, tb) == pytest.approx((held.t_p_o_us, held.t_b_o_us), abs=1e-6)]
+    assert w_held and min(w_held) <= min(fired)[0] / (1.0 - cfg.noise_rel * cfg.accept_sigmas)
 
 
 def test_expected_onset_follows_a_new_operating_point_from_its_first_event():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -479,3 +480,100 @@ def test_cusum_hold_never_probes_without_a_change_and_rechecks_after_one():
     for _ in range(3):                        # the level rises 2x: a recheck within 3
         opt.tell(2.0 * quad(opt.ask()))
     assert opt.state is DFPState.RECHECK
+
+
+# ---------------------------------------------------------- the incumbent and the cliff side
+
+def _probe_cycle(opt, W, n):
+    """n cycles of W, returning the asked points."""
+    asks = []
+    for _ in range(n):
+        y = opt.ask()
+        asks.append(y.copy())
+        opt.tell(W(y))
+    return asks
+
+
+def test_outlying_base_reading_is_measured_again_before_the_line_search():
+    """A base reading far above all its probes (the first event after an
+    operating-point change) is measured once more; the gradient then comes
+    from the second reading and the first trial stays a short step."""
+    opt = DFPOptimiser(Y0, BOX)
+    y = opt.ask()
+    opt.tell(100.0 * quad(y))                 # the spiked base
+    _probe_cycle(opt, quad, 4)                # four central probes
+    assert np.array_equal(opt.ask(), np.asarray(Y0))          # the base again
+    assert opt.state is DFPState.GRADIENT
+    opt.tell(quad(opt.ask()))
+    assert opt.state is DFPState.LINE_SEARCH
+    g = np.array([H @ units(np.asarray(Y0) - Y_STAR)])[0]     # exact gradient [W/unit]
+    assert np.array(opt.snapshot().grad) == pytest.approx(g, rel=1e-6)
+    trial = units(opt.ask() - np.asarray(Y0))
+    assert np.linalg.norm(trial) <= DFPConfig().initial_step + 1e-9
+    assert opt.best_W == pytest.approx(quad(Y0))             # not smoothed with the spike
+
+
+def test_start_pattern_is_the_incumbent_on_a_flat_noisy_objective():
+    """Where moving gains nothing (flat, 10 % noise) a move away from the
+    start is accepted only beyond the noise margin: the optimiser, searching
+    all the same (no gradient test on the noise: ``noise_sigmas=0``), ends
+    holding the start pattern in (nearly) every run; without the margin a
+    lucky trial wins in every run. 16 seeded runs each."""
+    def kept(config, seed):
+        opt = DFPOptimiser(Y0, BOX, config)
+        rng = np.random.default_rng(seed)
+        _probe_cycle(opt, lambda y: 1.0 + 0.1 * rng.standard_normal(), 80)
+        assert opt.iteration >= 1                              # it did search
+        return np.array_equal(opt.best_y, np.asarray(Y0))
+    searching = DFPConfig(noise_rel=0.3, noise_sigmas=0.0)
+    assert sum(kept(replace(searching, accept_sigmas=1.0), s) for s in range(16)) >= 14
+    assert sum(kept(searching, s) for s in range(16)) <= 2
+
+
+def test_incumbent_margin_still_follows_a_real_gradient():
+    """The margin blocks noise, not a minimum 15 units away (a 5 % noise
+    prior on a 2 % noise)."""
+    rng = np.random.default_rng(5)
+    opt = drive(DFPOptimiser(Y0, BOX, DFPConfig(noise_rel=0.05, accept_sigmas=1.0)), quad,
+                150, rng=rng, sigma=0.02)
+    assert quad(opt.best_y) < 1.5
+    assert np.linalg.norm(units(opt.best_y - Y_STAR)) < 1.5
+
+
+def test_cliff_side_probes_and_steps_are_shortened():
+    """``fd_up_fraction`` shortens the + probe of t_p (the three-point
+    gradient stays exact on a quadratic); ``up_fraction`` bounds every line
+    step's + t_p component, and the search still reaches the minimum."""
+    cfg = DFPConfig(fd_up_fraction=(0.5, 1.0), up_fraction=(0.25, 1.0), max_step=4.0)
+    opt = DFPOptimiser(Y0, BOX, cfg)
+    asks = _probe_cycle(opt, quad, 5)
+    offsets = [units(a - np.asarray(Y0)) for a in asks[1:]]
+    assert offsets[0] == pytest.approx([0.5, 0.0]) and offsets[1] == pytest.approx([-1.0, 0.0])
+    assert offsets[2] == pytest.approx([0.0, 1.0]) and offsets[3] == pytest.approx([0.0, -1.0])
+    g = H @ units(np.asarray(Y0) - Y_STAR)
+    assert np.array(opt.snapshot().grad) == pytest.approx(g, rel=1e-6)
+    record = []
+    drive(opt, quad, 200, record=record)
+    bases = [np.asarray(y_j) for _, _, y_j in record]
+    steps = [units(b - a)[0] for a, b in zip(bases, bases[1:]) if not np.array_equal(a, b)]
+    assert steps and max(steps) <= 0.25 * 4.0 + 1e-9
+    assert quad(opt.best_y) < 1.01
+
+
+def test_hold_offset_applies_once_per_search_that_moved():
+    """A search that moved holds ``hold_offset`` from its best measured
+    point (the safe side of a cliff); searching again from the held point
+    ends at the same held point (no walk of one offset per convergence)."""
+    cfg = DFPConfig(noise_rel=0.05, hold_confirm=False)    # a noisy landscape's tuning
+    plain = drive(DFPOptimiser(Y0, BOX, cfg), quad, 60)
+    opt = drive(DFPOptimiser(Y0, BOX, replace(cfg, hold_offset=(-0.3, 0.0))), quad, 60)
+    assert plain.state is DFPState.CONVERGED and opt.state is DFPState.CONVERGED
+    held = units(opt.ask())
+    assert held == pytest.approx(units(plain.best_y) + [-0.3, 0.0], abs=1e-9)
+    for _ in range(3):
+        opt.reset(opt.best_y)                 # search again from the held point
+        drive(opt, quad, 40)
+        assert opt.state is DFPState.CONVERGED
+        again = units(opt.ask())
+        assert abs(again[0] - held[0]) < 0.15            # a walk moves t_p by -0.3 each time
+        assert np.linalg.norm(again - held) < 0.3

@@ -199,3 +199,28 @@ def test_patterns_stay_inside_the_safe_limits_under_noise(seed, u, p, ripple):
         r = ecu.step()
         for cr in r.cylinders:
             ecu.controller(cr.cylinder).limits.check(cr.pattern)
+
+
+def _energy_after_first_event(seed: int, mode: ControlMode, step: bool, n: int = 25) -> float:
+    """True energy (Eq. 15, both stops, all cylinders) of ``n`` cycles after
+    the first event, from key-on or from a 12 -> 13.5 V step 30 cycles in."""
+    ecu = Ecu(EcuConfig(mode=mode), seed=seed)
+    if step:
+        run(ecu, 30)
+        ecu.set_operating_point(OperatingPointCommand(u_supply_V=13.5))
+    reports = run(ecu, n)
+    return sum(cr.w_open_true + cr.w_close_true for r in reports[1:] for cr in r.cylinders)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("step, limit", [(False, 2.0), (True, 1.2)])
+def test_closed_loop_costs_little_more_than_the_table_where_the_table_is_right(seed, step, limit):
+    """On scattered injectors whose table is nearly right (seeds 0 and 1),
+    the closed loop's probes, trials and holds cost at most ``limit`` x the
+    table alone's energy over the same cycles (same seed: same plants,
+    ripple and noise). With the earlier tuning (symmetric 5 us probes, steps
+    of 15 us toward the cliff, a spiked first reading taken as the base)
+    these were 4.8-5.3x at key-on and 2.5-3.5x after the step."""
+    closed = _energy_after_first_event(seed, ControlMode.CLOSED_LOOP_2D, step)
+    table = _energy_after_first_event(seed, ControlMode.TABLE_ONLY, step)
+    assert closed <= limit * table

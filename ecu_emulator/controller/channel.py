@@ -73,6 +73,7 @@ from .acquisition import SampledEvent
 from .dfp import DFPConfig, DFPState, PatternBounds, SearchMode, Vector, same_array
 from .strategies import Strategy, check_strategy, make_strategy
 from .lookup_table import LookupTable, Stop
+from .monitor import MonitorConfig
 from .observer import (AutoZero, MotionOnset, ObserverConfig, PositionObserver, Reconstruction,
                        TemperatureObserver, TemperatureObserverConfig, motion_onset)
 
@@ -273,12 +274,40 @@ def _dfp_tuned() -> DFPConfig:
       table starts within ~20 us of the optimum and a cliff lies beyond it;
       the generic 10 units (100 us) let one line-search trial throw the
       brake past the cliff (W x10-x100).
-    - ``spike_floor`` 1e-4: a measurement only counts as a spike above this
-      (the table's typical energy; the W noise is ~1e-5).
+    - ``spike_floor`` 3e-5: a measurement only counts as a spike above this
+      (twice a typical optimum, W_best ~1.5e-5 with the debiased seat
+      energy; the 1e-4 of the biased measurement let 10-30x hits pass).
+
+    The energy near the optimum is skewed over the 0.5 % rail ripple: a
+    brake a few us LATER (larger t_p) lets the needle hit (the expected
+    energy is 1.4-1.7x W_best at +2 us, 6-11x at +5 us, but 1.2x at -2 us
+    and 2.1x at -5 us; ``studies.metrics.expected_energy``). Hence, measured
+    with scripts/bench_control.py (seed 0, held-out seed 1; numbers in
+    the i13hold note):
+
+    - ``fd_up_fraction`` (0.5, 1): the later t_p probe is half the earlier
+      one (2.5 us / 5 us; the three-point formula takes unequal steps), and
+      ``fd_step_range`` (0.5, 1): probes never grow past 5 us / 15 us (the
+      adaptive step grew to 10 us / 30 us on the skewed noise; a +5 us
+      probe cost 25-160x W_best on a table that was already late).
+    - ``up_fraction`` (1/6, 1): a line-search step moves t_p later by at
+      most 0.5 unit (2.5 us, the probe's reach), earlier by up to 3 units.
+    - ``noise_rel`` 0.15, ``accept_sigmas`` 1: a gradient within the noise
+      of 15 % of the level is not followed and a move away from the table
+      (the incumbent) is kept only when it measured more than that noise
+      lower; ``hold_confirm`` False: no probes at the hold's first learnt
+      level; ``monitor`` k = 1 (the CUSUM reacts to rises of ~2 sigma, not
+      the 1-sigma drifts that restarted holds that were right).
+    - ``hold_offset`` (-0.3, 0): a search that moved holds 1.5 us earlier
+      than its best measured point: single cycles are lowest ~2 us past the
+      expected minimum (the ripple-free one, next to the cliff), where the
+      settled patterns sat (median +1.5-2 us, settled/best up to 5.6).
     """
-    return DFPConfig(scale_s=(5e-6, 15e-6), initial_step=1.0, max_step=3.0, spike_floor=1e-4,
-                     fd_up_fraction=(0.5, 1.0), up_fraction=(0.5, 1.0), noise_rel=0.15,
-                     accept_sigmas=1.0, hold_confirm=False)
+    return DFPConfig(scale_s=(5e-6, 15e-6), initial_step=1.0, max_step=3.0, spike_floor=3e-5,
+                     fd_step_range=(0.5, 1.0), fd_up_fraction=(0.5, 1.0),
+                     up_fraction=(0.5 / 3.0, 1.0), noise_rel=0.15, accept_sigmas=1.0,
+                     hold_confirm=False, monitor=MonitorConfig(k=1.0),
+                     hold_offset=(-0.3, 0.0))
 
 
 @dataclass(frozen=True)
@@ -301,9 +330,9 @@ class ChannelConfig:
       landscapes).
     - ``cliff_factor``, ``cliff_floor``: a measurement above
       ``cliff_factor * max(best W, cliff_floor)`` is a cliff hit and fences
-      the trust box (see :meth:`CylinderController._fence`); 5 and 1e-4
-      (five times the table's typical energy: noise and ripple never do
-      that). ``fence_min_gap_s``: a fence never comes closer to the best
+      the trust box (see :meth:`CylinderController._fence`); 5 and 3e-5
+      (ten times a typical debiased optimum; the 1e-4 of the biased
+      measurement let trials of 10-30x W_best be tried again and again). ``fence_min_gap_s``: a fence never comes closer to the best
       point than half of this (2 us, 5 us).
     - ``learn``: write converged patterns back into the table;
       ``learn_fraction``: the table at that operating point becomes the
@@ -349,7 +378,7 @@ class ChannelConfig:
     window: EnergyWindow = field(default_factory=EnergyWindow)
     trust_radius_s: tuple[float, float] = (40e-6, 120e-6)
     cliff_factor: float = 5.0
-    cliff_floor: float = 1e-4
+    cliff_floor: float = 3e-5
     fence_min_gap_s: tuple[float, float] = (2e-6, 5e-6)
     learn: bool = True
     learn_fraction: float = 0.8

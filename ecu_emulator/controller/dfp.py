@@ -387,6 +387,39 @@ class DFPConfig:
       ``"periodic"``: the rechecks every ``recheck_interval`` cycles with
       back-off and the median drift test (``drift_factor``,
       ``hold_window``) described above.
+    * ``hold_confirm``: with ``"cusum"``, the one central-gradient check at
+      the level the hold learnt first (True); False holds without it.
+    * ``fd_up_fraction`` [1], per coordinate: the probe in the + direction
+      is this fraction of the - one (a landscape with a cliff on one side:
+      probe it less far; the three-point gradient takes unequal steps).
+    * ``up_fraction`` [1], per coordinate: a line-search step moves the
+      coordinate up by at most this fraction of ``max_step`` (down by up
+      to ``max_step``).
+    * ``noise_rel`` [1]: a prior of the noise relative to the level, the
+      standard deviation at least ``noise_rel * best_W`` (``noise_rel_floor``
+      True) or until the hold measured it (False). Where the noise grows
+      with the energy (ripple, cliff hits), a fixed ``noise_sigma`` is too
+      small above the optimum and too large at it.
+    * ``accept_sigmas`` [1]: a point other than the best becomes the best
+      only when it measured more than this many noise standard deviations
+      lower (:meth:`DFPOptimiser.noise_estimate`). The start pattern (the
+      table's) is the incumbent: moves that gain less than the noise are
+      not kept, and the hold returns to it.
+    * ``stop_without_gain``: a line search none of whose trials beat the
+      incumbent by that margin ends the search in the hold (measured on
+      the plant: mixed, so off in the channel's tuning).
+    * ``hold_offset`` [unit], per coordinate: a search that moved from
+      where it started holds this far from its best measured point (a
+      landscape whose expected minimum lies beside the minimum of single
+      readings, e.g. before a cliff that the ripple makes some cycles
+      hit); the level is learnt there again. A search that did not move
+      holds where it is, so repeated convergences do not walk away.
+
+    Always on: a base reading above ``spike_factor`` times every one of its
+    probes (and above the spike floor) is measured once more before the
+    gradient is formed (the first event after an operating-point change,
+    fired before the new onsets were known, read 10-2000x the level and
+    its slope flung the first line search to ``max_step``).
     """
 
     scale_s: tuple[float, float] = (10e-6, 10e-6)
@@ -424,8 +457,10 @@ class DFPConfig:
     up_fraction: tuple[float, float] = (1.0, 1.0)
     stop_without_gain: bool = False
     noise_rel: float = 0.0
+    noise_rel_floor: bool = True
     accept_sigmas: float = 0.0
     hold_confirm: bool = True
+    hold_offset: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if len(self.scale_s) != 2 or min(self.scale_s) <= 0:
@@ -446,6 +481,10 @@ class DFPConfig:
             raise ValueError("recheck_interval and hold_window must be >= 1")
         if not 0.0 < self.best_smoothing <= 1.0:
             raise ValueError("best_smoothing must be in (0, 1]")
+        if not all(0.0 < f <= 1.0 for f in (*self.fd_up_fraction, *self.up_fraction)):
+            raise ValueError("fd_up_fraction and up_fraction must be in (0, 1]")
+        if self.noise_rel < 0 or self.accept_sigmas < 0:
+            raise ValueError("noise_rel and accept_sigmas must be >= 0")
         if self.hold_detection not in ("cusum", "periodic"):
             raise ValueError(f"hold_detection must be 'cusum' or 'periodic', "
                              f"not {self.hold_detection!r}")
@@ -824,6 +863,7 @@ class DFPOptimiser:
         if not np.all(np.isfinite(z0)):
             raise ValueError(f"start pattern {tuple(y0)} is not finite")
         self._best_z = self._clip(z0)
+        self._origin = self._best_z.copy()     # where this search started or last held
         self._best_f = math.inf
         self._last_f = math.nan
         self._W_start = math.nan
@@ -896,6 +936,7 @@ class DFPOptimiser:
         changes: state, metric, gradient and measurements stay valid."""
         dz = np.asarray(delta_s, float).reshape(2) / self._scale
         self._best_z = self._best_z - dz
+        self._origin = self._origin - dz
         self._z = self._z - dz
         self._x_k = self._x_k - dz
         self._req.z = self._req.z - dz
@@ -1131,12 +1172,17 @@ class DFPOptimiser:
         """Standard deviation of one W measurement [W]: the larger of the
         configured prior and the estimate from the held pattern's repeated
         measurements, ``median |W_k - W_(k-1)| / (0.6745 sqrt 2)`` over the
-        last 64 differences (0 while fewer than 5 are known)."""
-        est = 0.0
+        last 64 differences (0 while fewer than 5 are known), and
+        ``noise_rel * best_W`` (always, or until then: ``noise_rel_floor``)."""
+        cfg = self._cfg
         if len(self._noise_diffs) >= 5:
             est = _median(self._noise_diffs) / (0.6745 * math.sqrt(2.0))
-        rel = self._cfg.noise_rel * self._best_f if math.isfinite(self._best_f) else 0.0
-        return max(self._cfg.noise_sigma, est, rel)
+            if not cfg.noise_rel_floor:
+                return max(cfg.noise_sigma, est)
+        else:
+            est = 0.0
+        rel = cfg.noise_rel * self._best_f if math.isfinite(self._best_f) else 0.0
+        return max(cfg.noise_sigma, est, rel)
 
     def _small_gradient(self, g: np.ndarray, factor: float = 1.0) -> bool:
         """Termination test of step 2: |grad| < epsilon (scaled by
@@ -1414,9 +1460,11 @@ class DFPOptimiser:
                                        cfg.recheck_interval_max))
             self._recheck_ref = None
         if not keep_ref:
+            self._settle()
             self.n_converged += 1
             self._hold_ref = self._best_f
             self._hold_confirmed = False
+        self._origin = self._best_z.copy()
         self._state = DFPState.CONVERGED
         self._hold_count = 0
         self._hold_window.clear()
@@ -1424,6 +1472,18 @@ class DFPOptimiser:
         self._z = self._best_z.copy()
         self._f = self._best_f if math.isfinite(self._best_f) else None
         self._req = _Request(self._best_z.copy(), _Kind.HOLD)
+
+    def _settle(self) -> None:
+        """A search that moved ends ``hold_offset`` from the best point it
+        measured (see DFPConfig.hold_offset); the held level is learnt
+        there again. One that did not move holds where it is, so repeated
+        convergences do not walk the pattern away."""
+        off = np.zeros(2)
+        act = self._active()
+        off[act] = np.asarray(self._cfg.hold_offset, float)[act]
+        if not off.any() or same_array(self._best_z, self._origin):
+            return
+        self._best_z = self._clip(self._best_z + off)
 
     def _tell_hold(self, req: _Request, W: float) -> None:
         if self._hold_last is not None:
