@@ -548,7 +548,8 @@ def test_cliff_side_probes_and_steps_are_shortened():
     opt = DFPOptimiser(Y0, BOX, cfg)
     asks = _probe_cycle(opt, quad, 5)
     offsets = [units(a - np.asarray(Y0)) for a in asks[1:]]
-    assert offsets[0] == pytest.approx([0.5, 0.0]) and offsets[1] == pytest.approx([-1.0, 0.0])
+    # the shortened (+) probe comes last
+    assert offsets[0] == pytest.approx([-1.0, 0.0]) and offsets[1] == pytest.approx([0.5, 0.0])
     assert offsets[2] == pytest.approx([0.0, 1.0]) and offsets[3] == pytest.approx([0.0, -1.0])
     g = H @ units(np.asarray(Y0) - Y_STAR)
     assert np.array(opt.snapshot().grad) == pytest.approx(g, rel=1e-6)

@@ -1062,7 +1062,11 @@ class DFPOptimiser:
             # h/2 W'' bias would restart a converged optimiser for nothing.
             central = self._cfg.fd_scheme == "central" or state is DFPState.RECHECK
             if central and up >= 0.1 * h and dn >= 0.1 * h:
-                probes += [_Probe(i, up), _Probe(i, -dn)]
+                pair = [_Probe(i, up), _Probe(i, -dn)]
+                # The + side is the risky one when its probe is shortened:
+                # probe it last (the first cycles after a reset still carry
+                # the operating point's transient).
+                probes += pair[::-1] if self._cfg.fd_up_fraction[i] < 1.0 else pair
             elif up >= dn and up > 0:
                 probes.append(_Probe(i, up))
             elif dn > 0:
@@ -1133,6 +1137,8 @@ class DFPOptimiser:
         for pr in self._probes:
             by_coord.setdefault(pr.coord, []).append(pr)
         for i, prs in by_coord.items():
+            if len(prs) == 2:
+                prs = sorted(prs, key=lambda pr: -pr.offset)     # (+, -)
             values = [_measured(pr) for pr in prs]
             if len(prs) == 2:
                 (hp, fp), (hm, fm) = (prs[0].offset, values[0]), (-prs[1].offset, values[1])
