@@ -42,7 +42,8 @@ carries over instead. The optimisers themselves work in absolute times
 Robustness (the energy landscape has a cliff next to its minimum: a brake a
 few us too late or too long lets the needle hit at full speed or fall
 back, W x10-x1000): the DFP's own bounded steps (max 15 us / 45 us per line
-minimisation) and take-back of a much worse point; a trust box of
+minimisation, 2.5 us toward a later brake, probes of 2.5 us there, see
+:func:`_dfp_tuned`) and take-back of a much worse point; a trust box of
 +-(40 us, 120 us) around the table's base values; a fence that moves the
 trust box's bound halfway back toward the best point whenever a probe or
 trial lands on the cliff (it is not tried again until the next

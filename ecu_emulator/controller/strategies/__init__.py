@@ -17,11 +17,10 @@ Names (:data:`STRATEGIES`):
 - ``"spsa"``: simultaneous-perturbation stochastic approximation, :mod:`.spsa`.
 
 :data:`DEFAULT_STRATEGY` stays the paper's DFP: on
-``scripts/bench_optimisers.py --injectors 8 --no-warmup --cycles 15
---settle 20`` (seed 0, results/bench_optimisers.json) its mean
-``mean_over_best`` was 16.6 against 16.4 for Nelder-Mead (the lowest; 18.5
-Bayes, 26.7 SPSA), within the 10 % the issue allows; a full 20-injector run
-may change the order.
+``scripts/bench_optimisers.py --injectors 20`` (seed 0) its mean
+``mean_over_best`` is the lowest, 6.20 against 7.22 for Nelder-Mead, 8.84
+Bayes and 12.85 SPSA (with the cliff-side probing and the incumbent rule of
+the channel's DFP tuning; before them 7.29 against 7.23 for Nelder-Mead).
 """
 
 from __future__ import annotations
