@@ -387,6 +387,39 @@ class DFPConfig:
       ``"periodic"``: the rechecks every ``recheck_interval`` cycles with
       back-off and the median drift test (``drift_factor``,
       ``hold_window``) described above.
+    * ``hold_confirm``: with ``"cusum"``, the one central-gradient check at
+      the level the hold learnt first (True); False holds without it.
+    * ``fd_up_fraction`` [1], per coordinate: the probe in the + direction
+      is this fraction of the - one (a landscape with a cliff on one side:
+      probe it less far; the three-point gradient takes unequal steps).
+    * ``up_fraction`` [1], per coordinate: a line-search step moves the
+      coordinate up by at most this fraction of ``max_step`` (down by up
+      to ``max_step``).
+    * ``noise_rel`` [1]: a prior of the noise relative to the level, the
+      standard deviation at least ``noise_rel * best_W`` (``noise_rel_floor``
+      True) or until the hold measured it (False). Where the noise grows
+      with the energy (ripple, cliff hits), a fixed ``noise_sigma`` is too
+      small above the optimum and too large at it.
+    * ``accept_sigmas`` [1]: a point other than the best becomes the best
+      only when it measured more than this many noise standard deviations
+      lower (:meth:`DFPOptimiser.noise_estimate`). The start pattern (the
+      table's) is the incumbent: moves that gain less than the noise are
+      not kept, and the hold returns to it.
+    * ``stop_without_gain``: a line search none of whose trials beat the
+      incumbent by that margin ends the search in the hold (measured on
+      the plant: mixed, so off in the channel's tuning).
+    * ``hold_offset`` [unit], per coordinate: a search that moved from
+      where it started holds this far from its best measured point (a
+      landscape whose expected minimum lies beside the minimum of single
+      readings, e.g. before a cliff that the ripple makes some cycles
+      hit); the level is learnt there again. A search that did not move
+      holds where it is, so repeated convergences do not walk away.
+
+    Always on: a base reading above ``spike_factor`` times every one of its
+    probes (and above the spike floor) is measured once more before the
+    gradient is formed (the first event after an operating-point change,
+    fired before the new onsets were known, read 10-2000x the level and
+    its slope flung the first line search to ``max_step``).
     """
 
     scale_s: tuple[float, float] = (10e-6, 10e-6)
@@ -420,6 +453,14 @@ class DFPConfig:
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     fd_adaptive: bool = True
     fd_step_range: tuple[float, float] = (0.5, 2.0)
+    fd_up_fraction: tuple[float, float] = (1.0, 1.0)
+    up_fraction: tuple[float, float] = (1.0, 1.0)
+    stop_without_gain: bool = False
+    noise_rel: float = 0.0
+    noise_rel_floor: bool = True
+    accept_sigmas: float = 0.0
+    hold_confirm: bool = True
+    hold_offset: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if len(self.scale_s) != 2 or min(self.scale_s) <= 0:
@@ -440,6 +481,10 @@ class DFPConfig:
             raise ValueError("recheck_interval and hold_window must be >= 1")
         if not 0.0 < self.best_smoothing <= 1.0:
             raise ValueError("best_smoothing must be in (0, 1]")
+        if not all(0.0 < f <= 1.0 for f in (*self.fd_up_fraction, *self.up_fraction)):
+            raise ValueError("fd_up_fraction and up_fraction must be in (0, 1]")
+        if self.noise_rel < 0 or self.accept_sigmas < 0:
+            raise ValueError("noise_rel and accept_sigmas must be >= 0")
         if self.hold_detection not in ("cusum", "periodic"):
             raise ValueError(f"hold_detection must be 'cusum' or 'periodic', "
                              f"not {self.hold_detection!r}")
@@ -818,6 +863,7 @@ class DFPOptimiser:
         if not np.all(np.isfinite(z0)):
             raise ValueError(f"start pattern {tuple(y0)} is not finite")
         self._best_z = self._clip(z0)
+        self._origin = self._best_z.copy()     # where this search started or last held
         self._best_f = math.inf
         self._last_f = math.nan
         self._W_start = math.nan
@@ -890,6 +936,7 @@ class DFPOptimiser:
         changes: state, metric, gradient and measurements stay valid."""
         dz = np.asarray(delta_s, float).reshape(2) / self._scale
         self._best_z = self._best_z - dz
+        self._origin = self._origin - dz
         self._z = self._z - dz
         self._x_k = self._x_k - dz
         self._req.z = self._req.z - dz
@@ -965,7 +1012,7 @@ class DFPOptimiser:
             elif not self._is_spike(W):
                 a = self._cfg.best_smoothing
                 self._best_f = (1.0 - a) * self._best_f + a * W
-        elif W < self._best_f or not math.isfinite(self._best_f):
+        elif self._gains(W):
             self._best_z = z.copy()
             self._best_f = W
 
@@ -1009,19 +1056,24 @@ class DFPOptimiser:
         probes: list[_Probe] = []
         for i in self._active():
             h = float(self._fd_h[i])
-            up = min(h, self._hi[i] - self._z[i])
+            up = min(h * self._cfg.fd_up_fraction[i], self._hi[i] - self._z[i])
             dn = min(h, self._z[i] - self._lo[i])
             # A recheck always uses central differences: a forward gradient's
             # h/2 W'' bias would restart a converged optimiser for nothing.
             central = self._cfg.fd_scheme == "central" or state is DFPState.RECHECK
             if central and up >= 0.1 * h and dn >= 0.1 * h:
-                probes += [_Probe(i, up), _Probe(i, -dn)]
+                pair = [_Probe(i, up), _Probe(i, -dn)]
+                # The + side is the risky one when its probe is shortened:
+                # probe it last (the first cycles after a reset still carry
+                # the operating point's transient).
+                probes += pair[::-1] if self._cfg.fd_up_fraction[i] < 1.0 else pair
             elif up >= dn and up > 0:
                 probes.append(_Probe(i, up))
             elif dn > 0:
                 probes.append(_Probe(i, -dn))
         self._probes = probes
         self._probe_repeated = False
+        self._base_repeated = False
         self._upgraded = False
         self._confirm_old: tuple[np.ndarray, float] | None = None
         if self._f is None:
@@ -1041,6 +1093,12 @@ class DFPOptimiser:
 
     def _tell_gradient(self, req: _Request, W: float) -> None:
         if req.kind is _Kind.BASE:
+            if self._base_repeated and all(pr.value is not None for pr in self._probes):
+                # the re-measure of an outlying base (see _base_outlier)
+                self._record_best(req.z, W, force=same_array(req.z, self._best_z))
+                self._f = W
+                self._finish_gradient()
+                return
             if self._after_takeback:
                 # Back at the best point: a second high reading there is a real
                 # level change (operating point moved), not a spike.
@@ -1079,6 +1137,8 @@ class DFPOptimiser:
         for pr in self._probes:
             by_coord.setdefault(pr.coord, []).append(pr)
         for i, prs in by_coord.items():
+            if len(prs) == 2:
+                prs = sorted(prs, key=lambda pr: -pr.offset)     # (+, -)
             values = [_measured(pr) for pr in prs]
             if len(prs) == 2:
                 (hp, fp), (hm, fm) = (prs[0].offset, values[0]), (-prs[1].offset, values[1])
@@ -1118,11 +1178,17 @@ class DFPOptimiser:
         """Standard deviation of one W measurement [W]: the larger of the
         configured prior and the estimate from the held pattern's repeated
         measurements, ``median |W_k - W_(k-1)| / (0.6745 sqrt 2)`` over the
-        last 64 differences (0 while fewer than 5 are known)."""
-        est = 0.0
+        last 64 differences (0 while fewer than 5 are known), and
+        ``noise_rel * best_W`` (always, or until then: ``noise_rel_floor``)."""
+        cfg = self._cfg
         if len(self._noise_diffs) >= 5:
             est = _median(self._noise_diffs) / (0.6745 * math.sqrt(2.0))
-        return max(self._cfg.noise_sigma, est)
+            if not cfg.noise_rel_floor:
+                return max(cfg.noise_sigma, est)
+        else:
+            est = 0.0
+        rel = cfg.noise_rel * self._best_f if math.isfinite(self._best_f) else 0.0
+        return max(cfg.noise_sigma, est, rel)
 
     def _small_gradient(self, g: np.ndarray, factor: float = 1.0) -> bool:
         """Termination test of step 2: |grad| < epsilon (scaled by
@@ -1142,7 +1208,24 @@ class DFPOptimiser:
         per = math.sqrt(n_act / 2.0) if central else math.sqrt(2.0 * n_act)
         return sigma > 0 and gn < cfg.noise_sigmas * sigma * per / h
 
+    def _base_outlier(self) -> bool:
+        """The base reading is a spike against every one of its probes (the
+        first event after an operating-point change fired before the new
+        onsets were known, a misfire): a gradient from it points anywhere
+        and its slope flings the line search to ``max_step``. Measured once
+        more (once per gradient), the second reading replaces it."""
+        if self._base_repeated or not self._probes:
+            return False
+        low = max(_measured(pr) for pr in self._probes)
+        f0 = self._f_base
+        return f0 > self._cfg.spike_factor * low and f0 > self._spike_floor()
+
     def _finish_gradient(self) -> None:
+        if self._base_outlier():
+            self._base_repeated = True
+            self.n_probe_repeats += 1
+            self._req = _Request(self._z.copy(), _Kind.BASE)
+            return
         g = self._gradient_from_probes()
         if self._confirm_old is not None:
             g_old, f_old = self._confirm_old
@@ -1224,7 +1307,8 @@ class DFPOptimiser:
         lam_max = self._cfg.max_step / dn
         for i in range(2):
             if d[i] > 0:
-                lam_max = min(lam_max, (self._hi[i] - self._z[i]) / d[i])
+                lam_max = min(lam_max, (self._hi[i] - self._z[i]) / d[i],
+                              self._cfg.up_fraction[i] * self._cfg.max_step / d[i])
             elif d[i] < 0:
                 lam_max = min(lam_max, (self._lo[i] - self._z[i]) / d[i])
         self._d = d
@@ -1283,6 +1367,11 @@ class DFPOptimiser:
             self._enter_hold()
             return
         lam_b, f_b = ls.best_measured()
+        if self._cfg.stop_without_gain and not self._gains(f_b):
+            # No trial beat the incumbent by more than the noise: what the
+            # search could still find is not worth its probes here.
+            self._enter_hold()
+            return
         self._ls_best = (self._clip(self._z + lam_b * self._d), f_b) if lam_b > 0 else None
         z_new = self._clip(self._z + ls.lam_star * self._d)
         self._iteration += 1
@@ -1304,6 +1393,12 @@ class DFPOptimiser:
                 self._enter_hold()
                 return
         self._start_gradient(DFPState.GRADIENT)
+
+    def _gains(self, W: float) -> bool:
+        """``W`` beats the incumbent (the best point, at first the start
+        pattern) by more than ``accept_sigmas`` noise standard deviations."""
+        return (not math.isfinite(self._best_f) or
+                W < self._best_f - self._cfg.accept_sigmas * self.noise_estimate())
 
     def _upgrade_to_central(self) -> bool:
         """Forward differences carry a bias h/2 W'' that can point the
@@ -1371,9 +1466,11 @@ class DFPOptimiser:
                                        cfg.recheck_interval_max))
             self._recheck_ref = None
         if not keep_ref:
+            self._settle()
             self.n_converged += 1
             self._hold_ref = self._best_f
             self._hold_confirmed = False
+        self._origin = self._best_z.copy()
         self._state = DFPState.CONVERGED
         self._hold_count = 0
         self._hold_window.clear()
@@ -1381,6 +1478,18 @@ class DFPOptimiser:
         self._z = self._best_z.copy()
         self._f = self._best_f if math.isfinite(self._best_f) else None
         self._req = _Request(self._best_z.copy(), _Kind.HOLD)
+
+    def _settle(self) -> None:
+        """A search that moved ends ``hold_offset`` from the best point it
+        measured (see DFPConfig.hold_offset); the held level is learnt
+        there again. One that did not move holds where it is, so repeated
+        convergences do not walk the pattern away."""
+        off = np.zeros(2)
+        act = self._active()
+        off[act] = np.asarray(self._cfg.hold_offset, float)[act]
+        if not off.any() or same_array(self._best_z, self._origin):
+            return
+        self._best_z = self._clip(self._best_z + off)
 
     def _tell_hold(self, req: _Request, W: float) -> None:
         if self._hold_last is not None:
@@ -1402,7 +1511,7 @@ class DFPOptimiser:
                 # the held point's energy; the smoothed best may still carry
                 # the reading the convergence was judged on.
                 self._best_f = self._monitor.level()
-                if not drift and not self._hold_confirmed:
+                if not drift and not self._hold_confirmed and cfg.hold_confirm:
                     # One central-gradient check per convergence, against the
                     # level the hold just learnt: a convergence judged on a
                     # spiked or lucky reading is caught here, once.
