@@ -32,8 +32,8 @@ reinitialisation and cycles until within 10 % of the achievable reduction.
 family (``tests/truth_injector``: its own solve_ivp model, Froehlich-Kennelly
 B-H, its own driver; nothing shared with the plant the loop fits): 12 events
 each, 5 mA / 1 um noise, every second injector with the sense stage, drive
-edges on the 100 kHz acquisition grid (the FPGA switches synchronously, as
-the measurement format's reader assumes). Cases: effect-free (N); with
+edges on the 100 kHz acquisition grid, each exactly at its sample (the FPGA
+switches synchronously, as the measurement format's reader assumes). Cases: effect-free (N); with
 ``--effects``, each library effect at a drawn strength of 5-30 noise levels
 on its own injector, and the elastic pole stop (outside the library) at 10;
 current-only copies of the first ``--current-only`` injectors. The table
@@ -73,17 +73,24 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --foreign: every library effect and one outside it")
     ap.add_argument("--current-only", type=int, default=1, metavar="K",
                     help="with --foreign: current-only copies of the first K injectors (default 1)")
+    ap.add_argument("--first", type=int, default=0, metavar="SEED",
+                    help="with --foreign: the first injector's seed (default 0; for a run in "
+                         "chunks: --foreign 10 --first 10)")
+    ap.add_argument("--summarise", type=Path, nargs="+", metavar="JSON",
+                    help="the summary of the rows of earlier --foreign runs (chunks) together")
     ns = ap.parse_args(argv)
     if ns.events < 3:
         print("bench_identify: --events must be >= 3", file=sys.stderr)
         return 2
     from bench_tool.identify.evaluate import Watchdog
+    if ns.summarise:
+        return summarise(ns.summarise, ns.out)
     if ns.foreign is not None:
         if ns.foreign < 0:
             print("bench_identify: --foreign must be >= 0", file=sys.stderr)
             return 2
         with Watchdog():
-            return foreign(ns.foreign, ns.events, ns.effects, ns.current_only, ns.out)
+            return foreign(ns.foreign, ns.events, ns.effects, ns.current_only, ns.out, ns.first)
     if ns.sweep:
         with Watchdog():
             return sweep(ns.events, ns.out)
@@ -256,27 +263,21 @@ LIBRARY = ("eddy_current", "stop_adhesion", "lift_dependent_gas_force", "hystere
 
 
 def _on_grid(spec, rate: float = 100e3):
-    """The event with its drive edges on the acquisition grid."""
-    import dataclasses
-
-    def q(t: float) -> float:
-        return round(t * rate) / rate
-
-    ch = {"t_inj_s": q(spec.t_inj_s), "t_after_s": q(spec.t_after_s)}
-    for p, b in (("t_p_open_s", "t_b_open_s"), ("t_p_close_s", "t_b_close_s")):
-        if getattr(spec, b) > 0:
-            a = q(getattr(spec, p))
-            ch[p] = a
-            ch[b] = max(q(getattr(spec, p) + getattr(spec, b)) - a, 1.0 / rate)
-    return dataclasses.replace(spec, **ch)
+    """The event with its drive edges on the acquisition grid, each edge exactly at its
+    sample (``truth_injector.on_grid``; the rounding written here before left the sum
+    brake start + width one ulp after its sample on 0-4 of 36 edges per injector, which
+    the reader then put one sample late)."""
+    from truth_injector import on_grid
+    return on_grid(spec, rate)
 
 
-def _foreign_cases(n: int, with_effects: bool, current_only: int) -> list[dict]:
+def _foreign_cases(n: int, with_effects: bool, current_only: int, first: int = 0) -> list[dict]:
     import numpy as np
+    seeds = range(first, first + n)
     cases = [{"case": f"effect-free #{k}", "seed": k, "effect": None, "levels": 0.0, "lift": True}
-             for k in range(n)]
+             for k in seeds]
     cases += [{"case": f"current only #{k}", "seed": k, "effect": None, "levels": 0.0,
-               "lift": False} for k in range(min(current_only, n))]
+               "lift": False} for k in seeds[:max(current_only, 0)]]
     if with_effects:
         rng = np.random.default_rng(10)
         for j, name in enumerate(LIBRARY):
@@ -337,6 +338,10 @@ def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
             "stop_adhesion", "lift_dependent_gas_force") else "current"
         b, a = w.get(f"{ch}_excess_before"), w.get(f"{ch}_excess_after")
         row["where_cut"] = (b / a if a else math.inf) if b else None
+    b = d.get("base_fit") or {}
+    row["base_fit"] = {k: b.get(k) for k in (
+        "starts_tried", "retried", "sse_per_sample", "far_from_noise", "short_sse_per_sample_min",
+        "short_sse_per_sample_median", "short_sse_per_sample_max", "wall_s", "cpu_s")}
     row["magnetics"] = next((n for n in d["notes"] if n.startswith("magnetic description")), "")
     return row
 
@@ -346,13 +351,13 @@ def _fmt(v, spec=".2f") -> str:
 
 
 def foreign(n: int, events: int, with_effects: bool, current_only: int,
-            out_path: Path | None) -> int:
+            out_path: Path | None, first: int = 0) -> int:
     """The loop on injectors of the independent truth family (see the module docstring)."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-    cases = _foreign_cases(n, with_effects, current_only)
+    cases = _foreign_cases(n, with_effects, current_only, first)
     rows = []
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp, Progress(
@@ -369,17 +374,42 @@ def foreign(n: int, events: int, with_effects: bool, current_only: int,
                 f"x {_fmt(r['before_lift'])}->{_fmt(r['after_lift'])} (noise levels)  "
                 f"stroke {r['stroke_err_pct']:+.2f} %  R20 {r['r20_err_pct']:+.2f} %  "
                 f"added {','.join(r['added']) or '-'}  cover "
-                f"{sum(r['covered'].values())}/{len(r['covered'])}  {r['wall_s']} s "
-                f"({r['cpu_s']} s CPU)")
+                f"{sum(r['covered'].values())}/{len(r['covered'])}  base SSE/n "
+                f"{_fmt(r['base_fit']['sse_per_sample'], '.3g')} from "
+                f"{r['base_fit']['starts_tried']} starts ({_fmt(r['base_fit']['cpu_s'], '.0f')} s "
+                f"CPU)  {r['wall_s']} s ({r['cpu_s']} s CPU)")
             bar.advance(task)
-    total_s = time.perf_counter() - t_all
-    summary = _foreign_summary(rows, total_s)
+            # written after every case: a run stopped half-way keeps what it measured
+            _write(out_path, rows, _foreign_summary(rows, time.perf_counter() - t_all))
+    summary = _foreign_summary(rows, time.perf_counter() - t_all)
     for line in summary["lines"]:
         print(line)
+    _write(out_path, rows, summary)
+    return 0
+
+
+def _write(out_path: Path | None, rows: list[dict], summary: dict) -> None:
     if out_path:
         out_path.parent.mkdir(parents=True, exist_ok=True)
         out_path.write_text(json.dumps({"rows": rows, "summary": summary}, indent=2) + "\n",
                             encoding="utf-8")
+
+
+def summarise(paths: list[Path], out_path: Path | None) -> int:
+    """The summary of the rows of several ``--foreign`` JSON files (a run in chunks)."""
+    rows, total = [], 0.0
+    for p in paths:
+        try:
+            got = json.loads(p.read_text(encoding="utf-8"))
+            rows += got["rows"]
+            total += float(got["summary"]["total_s"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"bench_identify: {p}: not a --foreign result ({exc})", file=sys.stderr)
+            return 2
+    summary = _foreign_summary(rows, total)
+    for line in summary["lines"]:
+        print(line)
+    _write(out_path, rows, summary)
     return 0
 
 
@@ -410,6 +440,11 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
                                                for r in cur),
         "max_case_s": max((r["wall_s"] for r in rows), default=0.0),
         "max_case_cpu_s": max((r["cpu_s"] for r in rows), default=0.0),
+        "max_base_fit_cpu_s": max((r.get("base_fit", {}).get("cpu_s") or 0.0 for r in rows),
+                                  default=0.0),
+        "base_fit_far_from_noise": sum(bool(r.get("base_fit", {}).get("far_from_noise"))
+                                       for r in free),
+        "base_fit_retried": sum(bool(r.get("base_fit", {}).get("retried")) for r in rows),
         "load_average": os.getloadavg()[0], "total_s": round(total_s, 1),
     }
     lines = [
@@ -425,8 +460,11 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         f"outside the library: claimed {s['outside_claimed']}/{s['outside_cases']}",
         f"current only: {s['current_only_named_unidentified']}/{s['current_only']} name "
         "parameters they cannot identify",
+        f"base fit: far above the noise (SSE/n > 3) on {s['base_fit_far_from_noise']}/"
+        f"{s['effect_free']} effect-free, retried with more starts in {s['base_fit_retried']} "
+        f"cases; slowest base fit {s['max_base_fit_cpu_s']:.0f} s CPU (target < 60 s per fit)",
         f"slowest case {s['max_case_s']:.0f} s wall, {s['max_case_cpu_s']:.0f} s CPU (target "
-        f"< 60 s per fit); whole run {s['total_s']:.0f} s; load average "
+        f"< 5 min per loop); whole run {s['total_s']:.0f} s; load average "
         f"{s['load_average']:.1f} on {os.cpu_count()} cores",
     ]
     s["lines"] = lines

@@ -154,6 +154,20 @@ def test_events_of_a_draw_all_open_and_close(drawn):
         assert tr.opened and tr.closed and tr.t_open_s < tr.spec.t_inj_s
 
 
+@pytest.mark.parametrize("seed", [1, 4, 5])
+def test_every_drive_edge_is_exactly_on_a_sample_in_the_new_state(seed):
+    """The bench's driver and recorder share a clock: the sample at an edge shows the new
+    state. Edges computed as sums (brake start + width) used to land one ulp after their
+    sample on 1-4 of 36 edges of these seeds, which the reader then put a sample late."""
+    inj = draw_injector(seed, sense_stage=bool(seed % 2)).injector
+    specs = draw_events(inj, n_events=12, seed=seed)
+    for spec, tr in zip(specs, simulate_events(inj, specs), strict=True):
+        for t_edge, state in spec.edges(inj.power_stage.sense_stage)[1:]:
+            k = round(t_edge * 100e3)
+            assert t_edge == k / 100e3 == tr.t_s[k], (spec, t_edge)
+            assert tr.drive[k] == state and tr.drive[k - 1] != state, (spec, t_edge)
+
+
 def test_same_seed_same_injector_other_seed_other():
     assert draw_injector(4).injector == draw_injector(4).injector
     assert draw_injector(4).injector != draw_injector(5).injector

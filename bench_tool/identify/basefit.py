@@ -6,8 +6,23 @@ the psi-i points at the two stops, i.e. with the recorded lift):
 1. **mechanics**: only the mechanical parameters free, from the data's start
    and from the starts of :data:`MECHANICS_STARTS` (mass, spring and damping
    scaled: the bounce pattern has local minima in them); the best SSE wins;
-2. **all**: every free parameter from the best mechanics fit, and (a control)
-   straight from the start values; the lower SSE wins.
+2. **all, from several starts** (:func:`multi_start`): every free parameter,
+   from the best mechanics fit, straight from the start values, from the
+   starts a heuristic of :mod:`.initial` proposed but did not keep
+   (:attr:`.model.ModelSpace.alternative_starts`), and from
+   :data:`LHS_STARTS` points of a Latin hypercube around the start values in
+   the log-scaled (natural-unit) box; each start gets a short local fit
+   (:data:`SHORT_ITER` evaluations), the :data:`POLISHED` best are fitted to
+   the end, the lowest SSE wins. The fit's outcome was measured to depend
+   chaotically on sub-ulp changes of the data (drive edges rounded once more
+   to the sampling grid: SSE/n 1.0 against ~60 from the same start): one
+   local fit lands in whichever minimum its first steps reach;
+3. **retry**: a base fit whose noise-normalised SSE per sample is above
+   :data:`FAR_SSE_PER_SAMPLE` (the noise alone gives ~1) is not handed on as
+   if it fitted: :data:`RETRY_STARTS` further starts in a box twice as wide,
+   around the best so far, the same way; still far above, a note says so.
+
+Every start's SSE is kept (:class:`StartRecord`, in the JSON's ``base_fit``).
 
 A parameter that ends on its box (:func:`on_bounds`) gets a box
 :data:`WIDEN_FACTOR` times wider on that side and the stage "all" is run
@@ -20,10 +35,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
+from scipy.stats import qmc
 
 from .fit import FitResult, Objective, Progress, fit
 from .model import ModelSpace
@@ -34,11 +51,41 @@ MECHANICS_STARTS: tuple[Mapping[str, float], ...] = (
     {"mechanics.mass_kg": 2.0, "mechanics.k_damping_Ns_per_m": 3.0},
     {"mechanics.k_spring_N_per_m": 3.0, "mechanics.k_damping_Ns_per_m": 0.3},
 )
+#: Latin-hypercube starts of the stage "all" (first try) and of the retry.
+LHS_STARTS = 4
+RETRY_STARTS = 6
+#: Half-width of the hypercube around the start [natural units: 0.4 = x/÷1.5] by group;
+#: the mechanics carry the bounce pattern's local minima, the electrical and magnetic
+#: values are close to the data's already (:mod:`.initial`).
+LHS_HALF_WIDTH = {"mechanical": 0.4, "electric": 0.05, "magnetic": 0.15}
+LHS_HALF_WIDTH_OTHER = 0.15
+#: Function evaluations of a start's short local fit; how many of them are polished.
+SHORT_ITER = 8
+POLISHED = 2
+#: Noise-normalised SSE per sample above which the base fit is retried (noise alone: ~1).
+FAR_SSE_PER_SAMPLE = 3.0
+#: Seed of the hypercube (the starts are part of the method: the same data, the same starts).
+LHS_SEED = 20_260_610
+
 #: A box is widened by this factor (log parameters: on the ratio) on the side hit.
 WIDEN_FACTOR = 10.0
 MAX_WIDENINGS = 2
 #: Distance to a bound (natural units) below which a parameter is on it.
 BOUND_TOL = 1e-3
+
+
+@dataclass
+class StartRecord:
+    """One start of the stage "all": where from, SSE per sample after its short fit and,
+    if polished, after the full fit."""
+
+    label: str
+    short_sse_per_sample: float
+    polished_sse_per_sample: float | None = None
+
+    def to_dict(self) -> dict:
+        return {"start": self.label, "short_sse_per_sample": self.short_sse_per_sample,
+                "polished_sse_per_sample": self.polished_sse_per_sample}
 
 
 @dataclass
@@ -49,6 +96,32 @@ class BaseFit:
     space: ModelSpace
     on_bound: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    starts: list[StartRecord] = field(default_factory=list)
+    retried: bool = False
+    wall_s: float = 0.0
+    #: CPU time of the process (all threads) during the base fit
+    cpu_s: float = 0.0
+
+    @property
+    def sse_per_sample(self) -> float:
+        return self.fit.sse / max(self.fit.n_obs, 1)
+
+    @property
+    def far_from_noise(self) -> bool:
+        return self.sse_per_sample > FAR_SSE_PER_SAMPLE
+
+    def starts_summary(self) -> dict:
+        """What the JSON's ``base_fit`` says: the starts, the spread of their SSE."""
+        short = [r.short_sse_per_sample for r in self.starts]
+        return {"starts_tried": len(self.starts), "retried": self.retried,
+                "sse_per_sample": self.sse_per_sample,
+                "far_from_noise": self.far_from_noise,
+                "far_threshold_sse_per_sample": FAR_SSE_PER_SAMPLE,
+                "short_sse_per_sample_min": min(short, default=math.nan),
+                "short_sse_per_sample_median": float(np.median(short)) if short else math.nan,
+                "short_sse_per_sample_max": max(short, default=math.nan),
+                "wall_s": self.wall_s, "cpu_s": self.cpu_s,
+                "starts": [r.to_dict() for r in self.starts]}
 
 
 def on_bounds(space: ModelSpace, f: FitResult) -> dict[str, str]:
@@ -108,6 +181,7 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
 
     ``train.space`` is copied (the boxes may be widened) and left pointing at the copy.
     """
+    t0, c0 = time.perf_counter(), time.process_time()
     space = train.space.copy()
     train.space = space
     notes: list[str] = []
@@ -125,16 +199,25 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
             if best is None or got.sse < best.sse:
                 best = got
         start = dict(best.values)
-    result = fit(train, names, start=start, max_iter=max_iter, progress=progress,
-                 label="fit: paper's model, all parameters")
-    if best is not None:
-        # also straight from the data's start values: the mechanics stage, with the
-        # magnetics still at their start, can lead into a basin of its own
-        direct = fit(train, names, start=dict(space.values), max_iter=max_iter,
-                     progress=progress, label="fit: paper's model, all from the start values")
-        if direct.sse < result.sse:
-            result = direct
-            notes.append("the base fit straight from the start values beat the staged one")
+    starts = {"the mechanics stage": start} if best is not None else {}
+    starts["the start values"] = dict(space.values)
+    for what, alt in space.alternative_starts.items():
+        # only the fitted parameters move: the held ones stay at the kept start's values
+        starts[what] = dict(space.values) | {n: alt[n] for n in names if n in alt}
+    starts.update(lhs_starts(space, names, space.values, LHS_STARTS, 1.0, "hypercube"))
+    records: list[StartRecord] = []
+    result = multi_start(train, names, starts, max_iter, records, progress)
+    retried = False
+    if result.sse / max(result.n_obs, 1) > FAR_SSE_PER_SAMPLE:
+        retried = True
+        first = result.sse / max(result.n_obs, 1)
+        more = lhs_starts(space, names, result.values, RETRY_STARTS, 2.0, "retry")
+        again = multi_start(train, names, more, max_iter, records, progress)
+        if again.sse < result.sse:
+            result = again
+        notes.append(f"base fit at SSE/n {first:.3g} (far above the noise level, ~1) after "
+                     f"{len(starts)} starts: retried from {len(more)} more, now SSE/n "
+                     f"{result.sse / max(result.n_obs, 1):.3g}")
     hit = on_bounds(space, result)
     for _ in range(MAX_WIDENINGS):
         grown = [n for n, side in hit.items() if widen(space, n, side, PHYSICAL_LIMITS)]
@@ -151,4 +234,55 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
     for name in hit:
         result.ci95.pop(name, None)
         result.se_rel.pop(name, None)
-    return BaseFit(result, space, hit, notes)
+    if result.sse / max(result.n_obs, 1) > FAR_SSE_PER_SAMPLE:
+        notes.append(f"the base fit ends at SSE/n {result.sse / max(result.n_obs, 1):.3g}, far "
+                     f"above the noise level (~1), from {len(records)} starts: the paper's "
+                     "model does not fit these data, or the fit did not find its minimum; "
+                     "effects added to it may stand in for that")
+    return BaseFit(result, space, hit, notes, records, retried,
+                   round(time.perf_counter() - t0, 2), round(time.process_time() - c0, 2))
+
+
+def lhs_starts(space: ModelSpace, names: Sequence[str], centre: Mapping[str, float], n: int,
+               scale: float, label: str) -> dict[str, dict[str, float]]:
+    """``n`` starts of a Latin hypercube in natural units around ``centre``: half-width
+    :data:`LHS_HALF_WIDTH` x ``scale`` by group, clipped into the box."""
+    if n <= 0 or not names:
+        return {}
+    z0 = space.z_of(names, centre)
+    lo, hi = space.bounds(names)
+    hw = scale * np.array([LHS_HALF_WIDTH.get(space.specs[m].group, LHS_HALF_WIDTH_OTHER)
+                           for m in names])
+    u = qmc.LatinHypercube(d=len(names), seed=LHS_SEED + int(10 * scale)).random(n)
+    out = {}
+    for k, row in enumerate(u):
+        z = np.clip(z0 + (2.0 * row - 1.0) * hw, lo, hi)
+        out[f"{label} {k + 1}"] = space.values_from_z(names, z) | {
+            m: v for m, v in centre.items() if m not in names}
+    return out
+
+
+def multi_start(train: Objective, names: Sequence[str], starts: Mapping[str, Mapping[str, float]],
+                max_iter: int, records: list[StartRecord],
+                progress: Progress | None = None) -> FitResult:
+    """A short fit from each start, the :data:`POLISHED` best fitted to the end; the fit
+    with the lowest SSE. Appends one :class:`StartRecord` per start to ``records``."""
+    short: list[tuple[FitResult, StartRecord]] = []
+    for label, st in starts.items():
+        got = fit(train, names, start=st, max_iter=SHORT_ITER, progress=progress,
+                  label=f"fit: paper's model from {label}")
+        rec = StartRecord(label, got.sse / max(got.n_obs, 1))
+        records.append(rec)
+        short.append((got, rec))
+    short.sort(key=lambda pair: pair[0].sse)
+    best: FitResult | None = None
+    for got, rec in short[:POLISHED]:
+        done = fit(train, names, start=got.values, max_iter=max_iter, progress=progress,
+                   label=f"fit: paper's model, polishing the start from {rec.label}")
+        if done.sse > got.sse:
+            done = got
+        rec.polished_sse_per_sample = done.sse / max(done.n_obs, 1)
+        if best is None or done.sse < best.sse:
+            best = done
+    assert best is not None
+    return best

@@ -444,9 +444,19 @@ def _kept_if_better(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequ
     weights = Weights(sigma_i_A, sigma_x_m)
     old = Objective(space, setups, weights, True, masks).at()
     new = Objective(trial, setups, weights, True, masks).at()
-    if not new.sse < old.sse:
-        return [notes[0] + "; not kept: the start values before it fit the training events better"]
+    kept = new.sse < old.sse
+    # the loser stays a start of the base fit: which of two unfitted starts fits better
+    # was measured to say little about where the fit from each ends (SSE/n 72 against 1.0)
+    loser = (dict(space.values) if kept else dict(trial.values))
+    if trial.iron == space.iron and set(trial.specs) == set(space.specs):
+        what = "the values before the static psi-i fit" if kept else "the static psi-i fit"
+        space.alternative_starts[what] = loser
+    if not kept:
+        return [notes[0] + "; not kept: the start values before it fit the training events "
+                           "better (kept as a further start of the base fit)"]
+    alternatives = space.alternative_starts
     space.__dict__.update(trial.__dict__)
+    space.alternative_starts = alternatives
     return notes
 
 

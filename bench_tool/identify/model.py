@@ -278,6 +278,10 @@ class ModelSpace:
     #: paper's Fig. 3); ``single``: one iron path, casing and plunger take the core's
     #: curve and area (what terminal data can tell apart)
     iron: str = "paper"
+    #: start values a heuristic of :mod:`.initial` proposed (or replaced) and that lost
+    #: the comparison at the start: what proposed them -> values; the base fit tries
+    #: them too (:mod:`.basefit`), as the comparison of two unfitted starts says little
+    alternative_starts: dict[str, dict[str, float]] = field(default_factory=dict)
 
     @property
     def voltage_driven(self) -> bool:
@@ -286,7 +290,8 @@ class ModelSpace:
 
     def copy(self) -> "ModelSpace":
         return ModelSpace(self.base, dict(self.specs), dict(self.values), tuple(self.free),
-                          self.preset, list(self.notes), self.drive, self.iron)
+                          self.preset, list(self.notes), self.drive, self.iron,
+                          {k: dict(v) for k, v in self.alternative_starts.items()})
 
     # --- magnetic description
     def use_single_iron(self, knee: bool = False) -> None:

@@ -106,6 +106,8 @@ class IdentifyResult:
     #: held-out error where the paper's model missed most (its residual's
     #: densest phase), before and after on the same samples
     where_it_showed: PhaseComparison | None = None
+    #: the base fit's starts (:attr:`BaseStage.starts`)
+    base_fit: dict = field(default_factory=dict)
 
     def parameter_table(self, state: ModelState) -> dict[str, dict]:
         sp, f = state.space, state.fit
@@ -156,6 +158,7 @@ class IdentifyResult:
             "diagnosis_after_train": (after.train_diagnosis.to_dict()
                                       if after.train_diagnosis else None),
             "fit": {"before": _fit_summary(self.before.fit), "after": _fit_summary(after.fit)},
+            "base_fit": self.base_fit,
             "where_it_showed": (self.where_it_showed.to_dict()
                                 if self.where_it_showed is not None else None),
             "notes": self.notes,
@@ -361,6 +364,8 @@ class BaseStage:
     notes: list[str]
     #: every value at the start of the base fit (the data's start values)
     start_values: dict[str, float] = field(default_factory=dict)
+    #: the base fit's starts and the spread of their SSE (:meth:`.basefit.BaseFit.starts_summary`)
+    starts: dict = field(default_factory=dict)
 
 
 def screen_parameters(space: ModelSpace, data: LoopData, max_se: float) -> tuple[list[str], dict[str, str]]:
@@ -390,7 +395,8 @@ def fit_paper_model(space: ModelSpace, data: LoopData, opts: IdentifyOptions,
         notes.append(f"{name} ends on its {side} bound "
                      f"({state.space.specs[name].lo if side == 'lower' else state.space.specs[name].hi:.4g}"
                      f" {state.space.specs[name].unit}) even in the widened box: no interval")
-    return BaseStage(state, keep, held, base.on_bound, prior_values, notes, dict(space.values))
+    return BaseStage(state, keep, held, base.on_bound, prior_values, notes, dict(space.values),
+                     base.starts_summary())
 
 
 # --------------------------------------------------------------------------- stage 3-5: effects
@@ -691,7 +697,7 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
         candidates=search.candidates, not_identified=not_identified, poorly_identified=poorly,
         unexplained=bool(reason), unexplained_reason=reason, notes=notes,
         wall_s=time.perf_counter() - t_start, stop_reason=search.stop_reason,
-        where_it_showed=where)
+        where_it_showed=where, base_fit=base.starts)
 
 
 # --------------------------------------------------------------------------- the loop

@@ -50,7 +50,7 @@ event the operating point, the pattern, ``R(T)``, opening / closing times and
 first impact velocities.
 """
 
-from .family import Draw, draw_events, draw_injector, opens_and_closes
+from .family import Draw, draw_events, draw_injector, on_grid, opens_and_closes
 from .files import read_truth, simulate_events, to_measurement, truth_file, truth_record, write_case
 from .model import Impact, TruthTrace, event_model, simulate
 from .parameters import (EFFECT_KNOBS, LIBRARY_EFFECTS, Coil, Effects, EventSpec, Magnetics, Mechanics,
@@ -60,6 +60,6 @@ from .strength import effect_size, knob_for_noise_levels
 __all__ = [
     "EFFECT_KNOBS", "LIBRARY_EFFECTS", "Coil", "Draw", "Effects", "EventSpec", "Impact", "Magnetics",
     "Mechanics", "PowerStage", "Steel", "TruthInjector", "TruthTrace", "draw_events", "draw_injector",
-    "effect_size", "event_model", "knob_for_noise_levels", "opens_and_closes", "read_truth", "simulate",
+    "effect_size", "event_model", "knob_for_noise_levels", "on_grid", "opens_and_closes", "read_truth", "simulate",
     "simulate_events", "to_measurement", "truth_file", "truth_record", "write_case",
 ]

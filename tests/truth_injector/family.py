@@ -158,18 +158,43 @@ def _brakes(rng: np.random.Generator, t_open: float, t_close: float, t_inj: floa
             "t_p_close_s": _u(rng, 0.2, 0.7) * t_close, "t_b_close_s": _u(rng, 0.03e-3, 0.1e-3)}
 
 
-def _on_grid(spec: EventSpec, rate_hz: float | None) -> EventSpec:
-    """Edge times rounded to the sample grid (widths to at least one sample)."""
+def _width_onto(start: float, target: float) -> float:
+    """The float width w with ``start + w == target`` exactly (in floating point).
+
+    An edge the simulator computes as a sum (brake start + width) otherwise lands one ulp
+    before or after its sample, and the sample then shows the old state (the edge looks
+    a whole sample later to a reader that puts it at the first sample in the new state:
+    a 10 us error of a 70 V step in the flux integral).
+    """
+    w = target - start
+    for _ in range(64):
+        got = start + w
+        if got == target:
+            return w
+        w = float(np.nextafter(w, np.inf if got < target else -np.inf))
+    raise ArithmeticError(f"no width puts {start!r} + w on {target!r}")
+
+
+def on_grid(spec: EventSpec, rate_hz: float | None) -> EventSpec:
+    """Edge times rounded to the sample grid (widths to at least one sample), every edge
+    of :meth:`EventSpec.edges` exactly equal to its sample time k / ``rate_hz`` (the
+    samples of :func:`.model.simulate`), so that the sample at an edge shows the new
+    state, as the bench's synchronous driver and recorder do."""
     if rate_hz is None:
         return spec
-    dt = 1.0 / rate_hz
 
-    def q(t: float, least: int = 0) -> float:
-        return max(round(t * rate_hz), least) * dt
+    def k(t: float, least: int = 0) -> int:
+        return max(round(t * rate_hz), least)
 
-    return replace(spec, t_inj_s=q(spec.t_inj_s, 1), t_after_s=q(spec.t_after_s, 1),
-                   t_p_open_s=q(spec.t_p_open_s), t_b_open_s=q(spec.t_b_open_s, int(spec.t_b_open_s > 0)),
-                   t_p_close_s=q(spec.t_p_close_s), t_b_close_s=q(spec.t_b_close_s, int(spec.t_b_close_s > 0)))
+    k_inj, k_po, k_pc = k(spec.t_inj_s, 1), k(spec.t_p_open_s), k(spec.t_p_close_s)
+    k_bo = k(spec.t_b_open_s, int(spec.t_b_open_s > 0))
+    k_bc = k(spec.t_b_close_s, int(spec.t_b_close_s > 0))
+    t_inj, t_po = k_inj / rate_hz, k_po / rate_hz
+    t_pc = _width_onto(t_inj, (k_inj + k_pc) / rate_hz) if k_pc else 0.0
+    t_bo = _width_onto(t_po, (k_po + k_bo) / rate_hz) if k_bo else 0.0
+    t_bc = _width_onto(t_inj + t_pc, (k_inj + k_pc + k_bc) / rate_hz) if k_bc else 0.0
+    return replace(spec, t_inj_s=t_inj, t_after_s=k(spec.t_after_s, 1) / rate_hz, t_p_open_s=t_po,
+                   t_b_open_s=t_bo, t_p_close_s=t_pc, t_b_close_s=t_bc)
 
 
 def draw_events(inj: TruthInjector, n_events: int = 12, seed: int = 0,
@@ -186,13 +211,13 @@ def draw_events(inj: TruthInjector, n_events: int = 12, seed: int = 0,
                  "p_gas_bar": _u(rng, *P_RANGE_BAR)}
         probe = simulate(inj, EventSpec(t_inj_s=6e-3, t_after_s=T_AFTER_S, **point))
         t_inj = probe.t_open_s + _u(rng, 1.0e-3, 2.5e-3)
-        plain = _on_grid(EventSpec(t_inj_s=t_inj, t_after_s=T_AFTER_S, **point), grid_hz)
+        plain = on_grid(EventSpec(t_inj_s=t_inj, t_after_s=T_AFTER_S, **point), grid_hz)
         spec = plain
         if k % 2 == 1:
             t_close = probe.t_closed_s - 6e-3
             for _ in range(10):
                 brakes = _brakes(rng, probe.t_open_s, t_close, plain.t_inj_s)
-                candidate = _on_grid(replace(plain, **brakes), grid_hz)
+                candidate = on_grid(replace(plain, **brakes), grid_hz)
                 if opens_and_closes(simulate(inj, candidate)):
                     spec = candidate
                     break

@@ -1,0 +1,117 @@
+"""The base fit of the paper's model from several starts (issue 10, "several starts").
+
+Data: effect-free injector #0 of ``scripts/bench_identify.py --foreign`` (the
+independent truth of ``tests/truth_injector``), 12 events, 5 mA / 1 um.
+
+- The same injector's events with and without the benchmark's second rounding
+  to the sample grid fit to the same SSE level. Before, they did not (SSE/n
+  72 against 1.0): the rounding left edges one ulp after their sample, the
+  sample then showed the old drive state, and the recorded coil voltage the
+  model is driven with put the edge a whole sample (10 us of a 70 V step)
+  late. No start of the fit can undo that: the data differed, not the minimum.
+- A base fit far above the noise (such a one-sample-late edge, made on
+  purpose) is retried from more starts and says so, in the notes and in the
+  JSON's ``base_fit``, instead of being handed on as if it fitted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import truth_injector
+from bench_tool.identify.basefit import (FAR_SSE_PER_SAMPLE, LHS_HALF_WIDTH, LHS_STARTS,
+                                         RETRY_STARTS, lhs_starts)
+from bench_tool.identify.fit import Progress
+from bench_tool.identify.model import make_space
+from bench_tool.identify.pipeline import (IdentifyOptions, fit_paper_model, initialise_space,
+                                          prepare)
+
+ROOT = Path(__file__).resolve().parent.parent
+OPTIONS = IdentifyOptions(progress=False, candidates=())
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_identify_basefit",
+                                                  ROOT / "scripts" / "bench_identify.py")
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
+@pytest.fixture(scope="module")
+def injector0():
+    inj = truth_injector.draw_injector(0, sense_stage=False).injector
+    return inj, truth_injector.draw_events(inj, 12, 0)
+
+
+def _base_fit(tmp_path: Path, name: str, inj, specs):
+    path = tmp_path / f"{name}.csv"
+    truth_injector.write_case(path, inj, specs, 0,
+                              traces=truth_injector.simulate_events(inj, specs))
+    data = prepare([path], [], OPTIONS, 20.0)
+    space, _ = initialise_space(data, OPTIONS)
+    with Progress(False) as progress:
+        return fit_paper_model(space, data, OPTIONS, progress)
+
+
+def _sse_n(base) -> float:
+    return base.state.fit.sse / base.state.fit.n_obs
+
+
+def test_events_rounded_once_more_fit_to_the_same_level(tmp_path, injector0):
+    inj, specs = injector0
+    once = _base_fit(tmp_path, "once", inj, specs)
+    twice = _base_fit(tmp_path, "twice", inj, [_bench()._on_grid(s) for s in specs])
+    assert _sse_n(once) < 1.5 and _sse_n(twice) < 1.5, (_sse_n(once), _sse_n(twice))
+    assert abs(_sse_n(once) - _sse_n(twice)) < 0.05
+    # the starts are reported: the data's, the mechanics stage's, the hypercube's
+    starts = twice.starts
+    assert starts["starts_tried"] >= 2 + LHS_STARTS and not starts["retried"]
+    assert not starts["far_from_noise"]
+    labels = [s["start"] for s in starts["starts"]]
+    assert "the start values" in labels and "hypercube 1" in labels
+    assert (starts["short_sse_per_sample_min"] <= starts["short_sse_per_sample_median"]
+            <= starts["short_sse_per_sample_max"])
+    assert starts["sse_per_sample"] <= starts["short_sse_per_sample_min"] + 1e-9
+
+
+def test_a_base_fit_far_above_the_noise_is_retried_and_says_so(tmp_path, injector0):
+    inj, specs = injector0
+    # every main pulse ends one ulp after its sample: the recorded voltage puts the
+    # switch-off a sample late, which no parameter of the model can follow
+    late = [dataclasses.replace(s, t_inj_s=float(np.nextafter(s.t_inj_s, np.inf))) for s in specs]
+    base = _base_fit(tmp_path, "late", inj, late)
+    starts = base.starts
+    assert starts["retried"]
+    first = [s for s in starts["starts"] if not s["start"].startswith("retry")]
+    assert min(s["short_sse_per_sample"] for s in first) > FAR_SSE_PER_SAMPLE
+    assert sum(s["start"].startswith("retry") for s in starts["starts"]) == RETRY_STARTS
+    assert any("retried from" in n for n in base.notes)
+    if starts["far_from_noise"]:
+        assert any("far above the noise level" in n and "effects added" in n for n in base.notes)
+
+
+def test_hypercube_starts_stay_in_the_box_and_repeat():
+    space = make_space("injector")
+    names = [n for n in space.free if space.specs[n].group in LHS_HALF_WIDTH]
+    a = lhs_starts(space, names, space.values, 5, 1.0, "h")
+    b = lhs_starts(space, names, space.values, 5, 1.0, "h")
+    assert list(a) == [f"h {k}" for k in range(1, 6)] and a == b
+    lo, hi = space.bounds(names)
+    z0 = space.z_of(names)
+    hw = np.array([LHS_HALF_WIDTH[space.specs[n].group] for n in names])
+    zs = np.array([space.z_of(names, v) for v in a.values()])
+    assert np.all(zs >= lo - 1e-12) and np.all(zs <= hi + 1e-12)
+    assert np.all(np.abs(zs - z0) <= hw + 1e-12)
+    # a Latin hypercube: each parameter's five values fall in five different strata
+    # of its (unclipped) range
+    inside = np.all((z0 - hw > lo) & (z0 + hw < hi))
+    if inside:
+        strata = np.floor((zs - (z0 - hw)) / (2 * hw / 5)).astype(int)
+        assert all(len(set(col)) == 5 for col in strata.T)
