@@ -7,7 +7,8 @@ eddy-current effect of 800 A/(Wb/s), 5 mA / 1 um noise, 8 ms records at
 
 1. ``fit``: the least-squares fit of the paper's model (14 free parameters,
    B-H and mechanics among them) to all 12 events (the issue's target:
-   <= 60 s on this 2-core machine);
+   <= 60 s on this 2-core machine); the loop's own base fit from several
+   starts is timed inside step 2 (``identify_base_fit``);
 2. ``identify``: the whole loop on the same file (8 events fitted, 4 held
    out; baseline fit, residual diagnosis, all 7 candidates, refits,
    assessment).
@@ -131,12 +132,18 @@ def main(argv: list[str] | None = None) -> int:
         "fit_sse_per_sample": res.sse / res.n_obs,
         "identify_s": round(t_identify, 2), "identify_added_effects": result.added_effects,
         "target_s": TARGET_S, "fit_within_target": t_fit <= TARGET_S,
+        # the loop's own base fit (several starts, on its training events)
+        "identify_base_fit": {k: result.base_fit.get(k) for k in (
+            "starts_tried", "retried", "sse_per_sample", "wall_s", "cpu_s")},
     }
     print(f"fit of {ns.events} events ({n_samples} samples at 100 kHz, {len(res.names)} free "
           f"parameters): {t_fit:.1f} s ({res.nfev} evaluations, {res.njev} Jacobians) — target "
           f"<= {TARGET_S:.0f} s: {'met' if t_fit <= TARGET_S else 'MISSED'}")
+    b = out["identify_base_fit"]
     print(f"whole identify loop on the same file: {t_identify:.1f} s, added "
-          f"{', '.join(result.added_effects) or 'nothing'}")
+          f"{', '.join(result.added_effects) or 'nothing'}; its base fit from "
+          f"{b['starts_tried']} starts: {b['wall_s']} s ({b['cpu_s']} s CPU), SSE/n "
+          f"{b['sse_per_sample']:.3g}")
     if ns.out:
         ns.out.parent.mkdir(parents=True, exist_ok=True)
         ns.out.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")

@@ -52,6 +52,9 @@ def test_bench_identify_speed_mode_runs_the_loop_it_times(tmp_path):
     assert d["events"] == 3 and d["free_parameters"] >= 10 and d["fit_nfev"] >= 1
     assert d["fit_within_target"] is True
     assert d["identify_added_effects"][:1] == ["eddy_current"]   # the recording's effect
+    # the loop's base fit from several starts is reported with its own times
+    b = d["identify_base_fit"]
+    assert b["starts_tried"] >= 3 and b["cpu_s"] > 0 and b["wall_s"] > 0
 
 
 def test_bench_observer_scatter_writes_its_summary(tmp_path):
