@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 import truth_injector
-from bench_tool.identify.basefit import (FAR_SSE_PER_SAMPLE, LHS_HALF_WIDTH, LHS_STARTS,
-                                         RETRY_STARTS, lhs_starts)
+from bench_tool.identify.basefit import (FAR_SSE_PER_SAMPLE, LHS_BOX_SHARE, LHS_HALF_WIDTH,
+                                         LHS_STARTS, RETRY_STARTS, _half_width, lhs_starts)
 from bench_tool.identify.fit import Progress
 from bench_tool.identify.model import make_space
 from bench_tool.identify.pipeline import (IdentifyOptions, fit_paper_model, initialise_space,
@@ -99,13 +99,23 @@ def test_a_base_fit_far_above_the_noise_is_retried_and_says_so(tmp_path, injecto
 
 def test_hypercube_starts_stay_in_the_box_and_repeat():
     space = make_space("injector")
-    names = [n for n in space.free if space.specs[n].group in LHS_HALF_WIDTH]
+    names = list(space.free)
     a = lhs_starts(space, names, space.values, 5, 1.0, "h")
     b = lhs_starts(space, names, space.values, 5, 1.0, "h")
     assert list(a) == [f"h {k}" for k in range(1, 6)] and a == b
     lo, hi = space.bounds(names)
     z0 = space.z_of(names)
-    hw = np.array([LHS_HALF_WIDTH[space.specs[n].group] for n in names])
+    hw = np.array([_half_width(space.specs[n]) for n in names])
+    # log parameters by group; a linear one (restitution: natural unit 0.1) spans a share
+    # of its box, not +-0.04
+    for n, w in zip(names, hw, strict=True):
+        spec = space.specs[n]
+        if spec.log:
+            assert w == LHS_HALF_WIDTH[spec.group]
+        else:
+            lo_z, hi_z = spec.z_bounds()
+            assert w == pytest.approx(LHS_BOX_SHARE * (hi_z - lo_z) / 2)
+    assert _half_width(space.specs["mechanics.k_res_upper"]) * 0.1 > 0.15
     zs = np.array([space.z_of(names, v) for v in a.values()])
     assert np.all(zs >= lo - 1e-12) and np.all(zs <= hi + 1e-12)
     assert np.all(np.abs(zs - z0) <= hw + 1e-12)

@@ -59,6 +59,8 @@ RETRY_STARTS = 6
 #: values are close to the data's already (:mod:`.initial`).
 LHS_HALF_WIDTH = {"mechanical": 0.4, "electric": 0.05, "magnetic": 0.15}
 LHS_HALF_WIDTH_OTHER = 0.15
+#: A linear parameter's half-width: this share of its box's half-span.
+LHS_BOX_SHARE = 0.35
 #: Function evaluations of a start's short local fit; how many of them are polished.
 SHORT_ITER = 8
 POLISHED = 2
@@ -243,16 +245,26 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
                    round(time.perf_counter() - t0, 2), round(time.process_time() - c0, 2))
 
 
+def _half_width(spec) -> float:
+    """The hypercube's half-width of one parameter [natural units]: by group for a log
+    parameter; a share :data:`LHS_BOX_SHARE` of its box for a linear one (a restitution
+    coefficient's natural unit is 0.1 of its 0-1 range: the log rule would move it by
+    +-0.04, and the bounce pattern's minima lie +-0.3 apart)."""
+    if spec.log:
+        return LHS_HALF_WIDTH.get(spec.group, LHS_HALF_WIDTH_OTHER)
+    lo, hi = spec.z_bounds()
+    return LHS_BOX_SHARE * 0.5 * (hi - lo)
+
+
 def lhs_starts(space: ModelSpace, names: Sequence[str], centre: Mapping[str, float], n: int,
                scale: float, label: str) -> dict[str, dict[str, float]]:
     """``n`` starts of a Latin hypercube in natural units around ``centre``: half-width
-    :data:`LHS_HALF_WIDTH` x ``scale`` by group, clipped into the box."""
+    :func:`_half_width` x ``scale``, clipped into the box."""
     if n <= 0 or not names:
         return {}
     z0 = space.z_of(names, centre)
     lo, hi = space.bounds(names)
-    hw = scale * np.array([LHS_HALF_WIDTH.get(space.specs[m].group, LHS_HALF_WIDTH_OTHER)
-                           for m in names])
+    hw = scale * np.array([_half_width(space.specs[m]) for m in names])
     u = qmc.LatinHypercube(d=len(names), seed=LHS_SEED + int(10 * scale)).random(n)
     out = {}
     for k, row in enumerate(u):
