@@ -11,12 +11,17 @@ the psi-i points at the two stops, i.e. with the recorded lift):
    starts a heuristic of :mod:`.initial` proposed but did not keep
    (:attr:`.model.ModelSpace.alternative_starts`), and from
    :data:`LHS_STARTS` points of a Latin hypercube around the start values in
-   the log-scaled (natural-unit) box; each start gets a short local fit
+   the log-scaled (natural-unit) box (a linear parameter, such as a
+   restitution coefficient, over a share of its box: :func:`_half_width`);
+   each start gets a short local fit
    (:data:`SHORT_ITER` evaluations), the :data:`POLISHED` best are fitted to
-   the end, the lowest SSE wins. The fit's outcome was measured to depend
-   chaotically on sub-ulp changes of the data (drive edges rounded once more
-   to the sampling grid: SSE/n 1.0 against ~60 from the same start): one
-   local fit lands in whichever minimum its first steps reach;
+   the end, the lowest SSE wins. The bounce pattern has minima of its own:
+   on a foreign injector of the benchmark one local fit from the data's
+   start ended at SSE/n 73 (spring 2x, damping 2x, preload 0.7x the truth's),
+   the same fit from the true mechanics at 1.2. (An SSE/n of 72 against 1.0
+   on the same injector's events with and without a second rounding of the
+   drive edges was a different matter: the rounding moved edges a sample,
+   i.e. the data differed; see ``truth_injector.on_grid``);
 3. **retry**: a base fit whose noise-normalised SSE per sample is above
    :data:`FAR_SSE_PER_SAMPLE` (the noise alone gives ~1) is not handed on as
    if it fitted: :data:`RETRY_STARTS` further starts in a box twice as wide,
