@@ -121,9 +121,9 @@ def test_first_event_fires_no_brake_or_the_table_then_the_table():
     # the table's brakes, early by the margin and shorter (the onset is predicted, not seen)
     cfg = ChannelConfig()
     m_o, m_c = (m / US for m in cfg.onset_margin_s)
-    f = cfg.onset_width_factor
-    assert (p0.t_p_o_us, p0.t_b_o_us) == pytest.approx((1450.0 - m_o, 300.0 * f), abs=0.1)
-    assert (p0.t_p_c_us, p0.t_b_c_us) == pytest.approx((980.0 - m_c, 550.0 * f), abs=0.1)
+    f_o, f_c = cfg.onset_width_factor
+    assert (p0.t_p_o_us, p0.t_b_o_us) == pytest.approx((1450.0 - m_o, 300.0 * f_o), abs=0.1)
+    assert (p0.t_p_c_us, p0.t_b_c_us) == pytest.approx((980.0 - m_c, 550.0 * f_c), abs=0.1)
     # without the key-on resistance (or with first_event_brake off): no brake
     off = CylinderController(1, small_table(), LIMITS, OP,
                              config=ChannelConfig(first_event_brake=False))

@@ -411,19 +411,31 @@ class ChannelConfig:
       late costs 2-80x the energy of no brake (the cliff), one 20-30 us
       early 0.01-0.9x (at 10 V both sides are steep). That event is not
       told to the optimiser (it did not ask for it); the onset seen behind
-      it makes the next event's base. 15 us after key-on, measured
+      it makes the next event's base. The first margin measured
       (scripts/bench_control.py --quick, seed 0, start, w_first/W_no_brake
       opening/closing): 0.86/0.31 without a margin, 0.31/0.035 with 5 us,
       0.10/0.016 with 15 us (the key-on prediction's sd is 9 us).
-    - ``onset_width_factor``: with the margin, the brake's width is this
-      fraction of the table's: a shorter brake is much less sensitive to
-      where it lands. Measured (12 injectors of seeds 0-2, no noise, W over
-      W_no_brake at its worst over the injectors, for a brake placement
-      error e of -30..+30 us): full width, 15 us early: up to 21 (e = -30)
-      and 3 (e = +30) at 12 V; 0.7 of the width, 15 us early: at most 0.51
-      for e in -30..+25 us at 12 V, 0.56 at 13.5 V, 0.82 at 10 V (1.17 at
-      e = -30); at e = 0 it costs 0.03 / 0.04 / 0.13 of W_no_brake. The
-      key-on prediction is within -10..+22 us on seeds 0-2.
+    - ``onset_width_factor``: (opening, closing): with the margin, the
+      brake's width is this fraction of the table's: a shorter brake is much
+      less sensitive to where it lands. The defaults of both fields were
+      chosen on the EXPECTED cost of the first event after key-on over 40
+      injectors of the scatter (Ecu seeds 0-9, real key-on, the true Eq. 15
+      energy over the ripple), capped in the worst case: the cost is
+      W/W_best (W_best the lowest over a 23 x 18 grid of margin and width,
+      which is what the first event adds, divided by 40, to a 40-cycle
+      mean_over_best), with an extra Gaussian placement jitter of 0-10 us
+      for the noise on the measured supply and pressure. Opening, mean
+      W/W_best (worst W/W_no_brake) at jitter 0 / 4 / 7 / 10 us: 15 us and
+      0.7 (the earlier worst-case choice over 12 injectors) 27 / 29 / 35 /
+      43 (0.31 / 0.34 / 0.38 / 0.44); 25 us and 0.8: 9.9 / 10.9 / 13.7 /
+      19.0 (0.06 / 0.06 / 0.09 / 0.16). Closing: 15 us and 0.7: 39 / 39 /
+      40 / 41 (0.06 at most; the shorter brake itself costs); 10 us and
+      0.85: 10.8 / 11.8 / 15.0 / 19.7 (0.03 / 0.03 / 0.03 / 0.05). The
+      late side is still the cliff (opening, worst of 32 injectors, no
+      jitter): a brake 10 us later than the table's position costs up to
+      2.2x / 3.8x / 14x W_no_brake at 0.7 / 0.8 / 1.0 of the width. The
+      key-on prediction of the lift-off is within -12..+18 us on seeds
+      0-9. Measured at the start point (12 V, 9.3 bar, 58.7 deg C) only.
     - ``onset_margin_rel``: at a reinitialisation to a point not known,
       the margin is this fraction of the carried onset's move from where it
       was last seen, at most ``onset_margin_s``. 0 by default, measured
@@ -459,9 +471,9 @@ class ChannelConfig:
     onset_probe_after: int = 3
     onset_learning: float = 0.2
     first_event_brake: bool = True
-    onset_margin_s: tuple[float, float] = (15e-6, 15e-6)
+    onset_margin_s: tuple[float, float] = (25e-6, 10e-6)
     onset_margin_rel: float = 0.0
-    onset_width_factor: float = 0.7
+    onset_width_factor: tuple[float, float] = (0.8, 0.85)
     known_point_tol: tuple[float, float, float] = (0.3, 0.5, 10.0)
 
     def __post_init__(self) -> None:
@@ -693,11 +705,11 @@ class CylinderController:
         (``onset_width_factor``); such a stop's energy is not told to its
         optimiser (see ChannelConfig.onset_margin_s)."""
         y = {"opening": np.array(yo, float), "closing": np.array(yc, float)}
-        for name, st in self._stops.items():
+        for k, (name, st) in enumerate(self._stops.items()):
             st.margin_event = st.margin_s > 0.0
             if st.margin_event:
                 y[name][0] -= st.margin_s
-                y[name][1] *= self.config.onset_width_factor
+                y[name][1] *= self.config.onset_width_factor[k]
         return _pattern_us(y["opening"], y["closing"])
 
     def _onset_probes(self, pat: PulsePatternUs) -> PulsePatternUs:
