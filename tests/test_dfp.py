@@ -578,3 +578,54 @@ def test_hold_offset_applies_once_per_search_that_moved():
         again = units(opt.ask())
         assert abs(again[0] - held[0]) < 0.15            # a walk moves t_p by -0.3 each time
         assert np.linalg.norm(again - held) < 0.3
+
+
+def _cliff_slope(slope):
+    """A landscape falling by ``slope`` per unit of later t_p from Y0, flat
+    in t_b, with a cliff (W x100) beyond +0.75 units."""
+    def W(y):
+        u = units(np.asarray(y) - np.asarray(Y0))[0]
+        return 100.0 if u > 0.75 else 1.0 - slope * u
+    return W
+
+
+#: A cliff on the + t_p side: + probe 0.5 units, + step <= 0.5 units, FD
+#: steps <= 1 unit (as in the channel), the 15 % noise prior, and a search
+#: that runs on any gradient (noise_sigmas 0).
+CLIFF_CFG = DFPConfig(fd_up_fraction=(0.5, 1.0), up_fraction=(0.25, 1.0), max_step=2.0,
+                      fd_step_range=(0.5, 1.0),
+                      noise_rel=0.15, accept_sigmas=1.0, noise_sigmas=0.0, hold_confirm=False)
+
+
+@pytest.mark.parametrize("reach_from_best, hits", [(False, True), (True, False)])
+def test_cliff_side_probe_is_measured_from_the_incumbent(reach_from_best, hits):
+    """A step toward the cliff that gains less than the noise moves the base
+    but not the incumbent; measured from the base, the next + probe lands on
+    the cliff (twice: a spiked probe is read again); with
+    ``cliff_reach_from_best`` no later probe or step passes the incumbent
+    plus its short reach."""
+    cfg = replace(CLIFF_CFG, cliff_reach_from_best=reach_from_best)
+    opt, W, record = DFPOptimiser(Y0, BOX, cfg), _cliff_slope(0.05), []
+    drive(opt, W, 30, record=record)
+    later = [units(y - np.asarray(Y0))[0] for y, _, _ in record]
+    assert max(later) >= 0.5 - 1e-9                    # it did step toward the cliff
+    assert np.array_equal(opt.best_y, np.asarray(Y0))  # gains below the noise: kept the start
+    assert any(W(y) > 10.0 for y, _, _ in record) is hits
+    if reach_from_best:
+        assert max(later) <= 0.5 + 1e-9
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_move_toward_the_cliff_needs_the_stricter_margin(direction):
+    """A trial that reads 2 noise sigmas below the start becomes the best
+    with the margin of 1 sigma; with ``cliff_accept_sigmas`` 2.5 only when
+    it lies on the early (safe) side, not on the cliff side."""
+    slope = direction * 0.6                             # 0.5 unit: 0.3 = 2 sigma of 0.15
+
+    def W(y):
+        u = units(np.asarray(y) - np.asarray(Y0))[0]
+        return max(1.0 - slope * u, 0.7)                # no further gain beyond 2 sigma
+    for strict in (None, 2.5):
+        opt = drive(DFPOptimiser(Y0, BOX, replace(CLIFF_CFG, cliff_accept_sigmas=strict)), W, 12)
+        moved = not np.array_equal(opt.best_y, np.asarray(Y0))
+        assert moved is (strict is None or direction < 0), (strict, direction)

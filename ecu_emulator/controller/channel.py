@@ -333,12 +333,24 @@ def _dfp_tuned() -> DFPConfig:
       than its best measured point: single cycles are lowest ~2 us past the
       expected minimum (the ripple-free one, next to the cliff), where the
       settled patterns sat (median +1.5-2 us, settled/best up to 5.6).
+    - ``cliff_accept_sigmas`` 2.5, ``cliff_reach_from_best``: a later t_p
+      becomes the incumbent only when it measured 2.5 noise sigmas lower
+      (not 1), and the later probe / step never reaches past the incumbent
+      plus 2.5 us. Found at key-on (seed 0, cylinder 3, closing): a trial
+      2.5 us later read 1.5 sigma low on the ~50 % closing noise (its true
+      energy was 1.7x the table's), was kept, and the next +2.5 us probe
+      from it hit the cliff twice (13-19x W_best). Measured with
+      scripts/bench_control.py (numbers in the i13cliff note): the start
+      closing's vs-table ratio 0.82 -> 0.93 (seed 0), 0.88 -> 1.03
+      (seed 1); either rule alone fixed only one seed; 1.5, 2.0 and 3.0
+      sigmas left the seed-0 warm-up closing at 0.89-0.90.
     """
     return DFPConfig(scale_s=(5e-6, 15e-6), initial_step=1.0, max_step=3.0, spike_floor=3e-5,
                      fd_step_range=(0.5, 1.0), fd_up_fraction=(0.5, 1.0),
                      up_fraction=(0.5 / 3.0, 1.0), noise_rel=0.15, accept_sigmas=1.0,
                      hold_confirm=False, monitor=MonitorConfig(k=1.0),
-                     hold_offset=(-0.3, 0.0))
+                     hold_offset=(-0.3, 0.0), cliff_accept_sigmas=2.5,
+                     cliff_reach_from_best=True)
 
 
 @dataclass(frozen=True)

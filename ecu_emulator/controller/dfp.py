@@ -414,6 +414,15 @@ class DFPConfig:
       readings, e.g. before a cliff that the ripple makes some cycles
       hit); the level is learnt there again. A search that did not move
       holds where it is, so repeated convergences do not walk away.
+    * ``cliff_accept_sigmas`` [1] (None: ``accept_sigmas``): the incumbent
+      margin of a point that lies further up than the best on a cliff-side
+      coordinate (one whose ``fd_up_fraction`` or ``up_fraction`` is below
+      1): a move toward the cliff is kept only at this stricter margin.
+    * ``cliff_reach_from_best``: the cliff-side + probe and line-search
+      step are measured from the incumbent, not from the running base: they
+      never reach past the best point plus their short reach (a base that
+      moved up on a lucky reading would otherwise carry the next probe
+      onto the cliff).
 
     Always on: a base reading above ``spike_factor`` times every one of its
     probes (and above the spike floor) is measured once more before the
@@ -461,6 +470,8 @@ class DFPConfig:
     accept_sigmas: float = 0.0
     hold_confirm: bool = True
     hold_offset: tuple[float, float] = (0.0, 0.0)
+    cliff_accept_sigmas: float | None = None
+    cliff_reach_from_best: bool = False
 
     def __post_init__(self) -> None:
         if len(self.scale_s) != 2 or min(self.scale_s) <= 0:
@@ -485,6 +496,8 @@ class DFPConfig:
             raise ValueError("fd_up_fraction and up_fraction must be in (0, 1]")
         if self.noise_rel < 0 or self.accept_sigmas < 0:
             raise ValueError("noise_rel and accept_sigmas must be >= 0")
+        if self.cliff_accept_sigmas is not None and self.cliff_accept_sigmas < 0:
+            raise ValueError("cliff_accept_sigmas must be >= 0 (or None)")
         if self.hold_detection not in ("cusum", "periodic"):
             raise ValueError(f"hold_detection must be 'cusum' or 'periodic', "
                              f"not {self.hold_detection!r}")
@@ -1012,7 +1025,7 @@ class DFPOptimiser:
             elif not self._is_spike(W):
                 a = self._cfg.best_smoothing
                 self._best_f = (1.0 - a) * self._best_f + a * W
-        elif self._gains(W):
+        elif self._gains(W, z):
             self._best_z = z.copy()
             self._best_f = W
 
@@ -1056,7 +1069,8 @@ class DFPOptimiser:
         probes: list[_Probe] = []
         for i in self._active():
             h = float(self._fd_h[i])
-            up = min(h * self._cfg.fd_up_fraction[i], self._hi[i] - self._z[i])
+            reach = h * self._cfg.fd_up_fraction[i]
+            up = min(reach, self._cliff_cap(i, reach) - self._z[i])
             dn = min(h, self._z[i] - self._lo[i])
             # A recheck always uses central differences: a forward gradient's
             # h/2 W'' bias would restart a converged optimiser for nothing.
@@ -1307,8 +1321,9 @@ class DFPOptimiser:
         lam_max = self._cfg.max_step / dn
         for i in range(2):
             if d[i] > 0:
-                lam_max = min(lam_max, (self._hi[i] - self._z[i]) / d[i],
-                              self._cfg.up_fraction[i] * self._cfg.max_step / d[i])
+                reach = self._cfg.up_fraction[i] * self._cfg.max_step
+                lam_max = min(lam_max, (self._cliff_cap(i, reach) - self._z[i]) / d[i],
+                              reach / d[i])
             elif d[i] < 0:
                 lam_max = min(lam_max, (self._lo[i] - self._z[i]) / d[i])
         self._d = d
@@ -1326,8 +1341,9 @@ class DFPOptimiser:
         tol = 1e-9
         d = d.copy()
         for i in range(2):
+            hi = self._cliff_cap(i, self._cfg.up_fraction[i] * self._cfg.max_step)
             if (self._z[i] <= self._lo[i] + tol and d[i] < 0) or \
-                    (self._z[i] >= self._hi[i] - tol and d[i] > 0):
+                    (self._z[i] >= hi - tol and d[i] > 0):
                 d[i] = 0.0
         return d
 
@@ -1367,7 +1383,7 @@ class DFPOptimiser:
             self._enter_hold()
             return
         lam_b, f_b = ls.best_measured()
-        if self._cfg.stop_without_gain and not self._gains(f_b):
+        if self._cfg.stop_without_gain and not self._gains(f_b, self._clip(self._z + lam_b * self._d)):
             # No trial beat the incumbent by more than the noise: what the
             # search could still find is not worth its probes here.
             self._enter_hold()
@@ -1394,11 +1410,30 @@ class DFPOptimiser:
                 return
         self._start_gradient(DFPState.GRADIENT)
 
-    def _gains(self, W: float) -> bool:
-        """``W`` beats the incumbent (the best point, at first the start
-        pattern) by more than ``accept_sigmas`` noise standard deviations."""
-        return (not math.isfinite(self._best_f) or
-                W < self._best_f - self._cfg.accept_sigmas * self.noise_estimate())
+    def _cliff_coords(self) -> list[int]:
+        """Coordinates whose + side is the cliff (a shortened probe or step)."""
+        cfg = self._cfg
+        return [i for i in range(2) if cfg.fd_up_fraction[i] < 1.0 or cfg.up_fraction[i] < 1.0]
+
+    def _gains(self, W: float, z: np.ndarray | None = None) -> bool:
+        """``W`` (measured at ``z``) beats the incumbent (the best point, at
+        first the start pattern) by more than ``accept_sigmas`` noise
+        standard deviations; ``cliff_accept_sigmas`` when ``z`` lies further
+        up than the best on a cliff-side coordinate."""
+        if not math.isfinite(self._best_f):
+            return True
+        sigmas = self._cfg.accept_sigmas
+        if (self._cfg.cliff_accept_sigmas is not None and z is not None and
+                any(z[i] > self._best_z[i] + 1e-9 for i in self._cliff_coords())):
+            sigmas = self._cfg.cliff_accept_sigmas
+        return W < self._best_f - sigmas * self.noise_estimate()
+
+    def _cliff_cap(self, i: int, reach: float) -> float:
+        """Highest value of coordinate ``i`` a probe or trial of ``reach``
+        units may take (see DFPConfig.cliff_reach_from_best)."""
+        if self._cfg.cliff_reach_from_best and i in self._cliff_coords():
+            return min(self._hi[i], self._best_z[i] + reach)
+        return self._hi[i]
 
     def _upgrade_to_central(self) -> bool:
         """Forward differences carry a bias h/2 W'' that can point the
