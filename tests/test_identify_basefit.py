@@ -28,8 +28,8 @@ from bench_tool.identify.basefit import (FAR_SSE_PER_SAMPLE, LHS_BOX_SHARE, LHS_
                                          LHS_STARTS, RETRY_STARTS, _half_width, lhs_starts)
 from bench_tool.identify.fit import Progress
 from bench_tool.identify.model import make_space
-from bench_tool.identify.pipeline import (IdentifyOptions, fit_paper_model, initialise_space,
-                                          prepare)
+from bench_tool.identify.pipeline import (IdentifyOptions, fit_paper_model, identify,
+                                          initialise_space, prepare)
 
 ROOT = Path(__file__).resolve().parent.parent
 OPTIONS = IdentifyOptions(progress=False, candidates=())
@@ -125,3 +125,25 @@ def test_hypercube_starts_stay_in_the_box_and_repeat():
     if inside:
         strata = np.floor((zs - (z0 - hw)) / (2 * hw / 5)).astype(int)
         assert all(len(set(col)) == 5 for col in strata.T)
+
+
+def test_current_only_names_the_stroke_it_cannot_fix(tmp_path, injector0):
+    """Injector #0's current-only copy (the benchmark's "current only #0"): without lift
+    the stroke has no measurement of its own, and its standard errors (0.3 % from the data,
+    6 % with the held parameters) said it was fixed while the fit put it twice the truth.
+    The report must name it as not identified from current-only data; the resistance,
+    which the settled u/i measures, must not be named."""
+    inj, specs = injector0
+    specs = [truth_injector.on_grid(s, 100e3) for s in specs]
+    path = tmp_path / "current_only.csv"
+    truth_injector.write_case(path, inj, specs, 0,
+                              traces=truth_injector.simulate_events(inj, specs), with_lift=False)
+    r = identify([path], options=dataclasses.replace(OPTIONS, max_effects=0))
+    d = r.to_dict()
+    assert d["after"]["lift_rms_m"] is None
+    assert "mechanics.stroke_m" in d["not_identified"], (d["not_identified"],
+                                                         d["poorly_identified"])
+    assert "current only" in d["not_identified"]["mechanics.stroke_m"]
+    named = set(d["not_identified"]) | set(d["poorly_identified"])
+    assert "coil.r20_ohm" not in named
+    assert d["parameters"]["coil.r20_ohm"]["value"] == pytest.approx(inj.coil.r20_ohm, rel=0.02)

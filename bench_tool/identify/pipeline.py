@@ -639,6 +639,34 @@ def poorly_identified(after: ModelState, use_lift: bool, skip: Mapping[str, str]
     return poorly
 
 
+#: Parameters whose only measurement is the lift record (the stroke: the lift plateau,
+#: :mod:`.initial`); without it they start from the preset's prior and nothing else in the
+#: data measures them directly. Their standard errors cannot say so: they assume the model
+#: is right. On a foreign injector's current-only copy (benchmark, current only #0) the
+#: stroke's was 0.3 % from the data alone (6 % with the held parameters) and the value
+#: +108 % off. A profile check (the stroke moved x0.5 / x1.4, the rest refitted, judged on
+#: held-out data) was tried and dropped: the refits stopped in other bounce-pattern minima
+#: (training SSE/n 36-780 against 1.7) and their held-out verdict said nothing.
+MEASURED_BY_LIFT_ONLY = ("mechanics.stroke_m",)
+
+
+def lift_only_parameters(after: ModelState, use_lift: bool) -> dict[str, str]:
+    """Without lift: the fitted parameters of :data:`MEASURED_BY_LIFT_ONLY`, name -> why."""
+    if use_lift:
+        return {}
+    named = {}
+    for name in MEASURED_BY_LIFT_ONLY:
+        if name in after.fit.names and not after.space.specs[name].source.startswith("data"):
+            spec = after.space.specs[name]
+            se = after.fit.se_rel.get(name)
+            named[name] = (f"current only: no lift recorded, the only measurement of it; fitted "
+                           f"{after.fit.values[name]:.4g} {spec.unit} from the prior {spec.prior:.4g}"
+                           f" through the model alone (its standard error"
+                           f"{f' {100 * se:.1f} %' if se is not None else ''} assumes the model "
+                           "is right)")
+    return named
+
+
 def unexplained_reason(d: Diagnosis, added: Sequence[str]) -> str:
     """'' when the held-out residual is white, else why the model leaves it unexplained."""
     if not d.structured:
@@ -676,6 +704,8 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
     for name, side in base.on_bound.items():
         if name in after.fit.names and name not in after.fit.ci95:
             not_identified[name] = f"on its {side} bound after widening the box (no interval)"
+    for name, why in lift_only_parameters(after, data.use_lift).items():
+        not_identified.setdefault(name, why)
     poorly = poorly_identified(after, data.use_lift, not_identified)
     for se, combo in weak_directions(after.fit.jac, after.fit.names):
         what = " + ".join(f"{w:+.2f} {n}" for n, w in combo.items())
