@@ -23,9 +23,10 @@ the psi-i points at the two stops, i.e. with the recorded lift):
    drive edges was a different matter: the rounding moved edges a sample,
    i.e. the data differed; see ``truth_injector.on_grid``);
 3. **retry**: a base fit whose noise-normalised SSE per sample is above
-   :data:`FAR_SSE_PER_SAMPLE` (the noise alone gives ~1) is not handed on as
+   :data:`RETRY_SSE_PER_SAMPLE` (the noise alone gives ~1) is not handed on as
    if it fitted: :data:`RETRY_STARTS` further starts in a box twice as wide,
-   around the best so far, the same way; still far above, a note says so.
+   around the best so far, the same way; still above
+   :data:`FAR_SSE_PER_SAMPLE` after that, a note says so.
 
 Every start's SSE is kept (:class:`StartRecord`, in the JSON's ``base_fit``).
 
@@ -70,6 +71,11 @@ LHS_BOX_SHARE = 0.35
 SHORT_ITER = 8
 POLISHED = 2
 #: Noise-normalised SSE per sample above which the base fit is retried (noise alone: ~1).
+#: Measured on the benchmark's foreign injectors, every fit retried (i10b2): #4 at 1.41 went
+#: to 1.00, #6 at 1.16 and #1, #11, #19 at 2.31, 2.29, 2.41 stayed where they were (the
+#: same minimum again: model error, not a missed minimum); a retry costs 4-7 s CPU.
+RETRY_SSE_PER_SAMPLE = 1.3
+#: Above this SSE per sample the base fit is far from the noise: a note says so.
 FAR_SSE_PER_SAMPLE = 3.0
 #: Seed of the hypercube (the starts are part of the method: the same data, the same starts).
 LHS_SEED = 20_260_610
@@ -124,6 +130,7 @@ class BaseFit:
                 "sse_per_sample": self.sse_per_sample,
                 "far_from_noise": self.far_from_noise,
                 "far_threshold_sse_per_sample": FAR_SSE_PER_SAMPLE,
+                "retry_threshold_sse_per_sample": RETRY_SSE_PER_SAMPLE,
                 "short_sse_per_sample_min": min(short, default=math.nan),
                 "short_sse_per_sample_median": float(np.median(short)) if short else math.nan,
                 "short_sse_per_sample_max": max(short, default=math.nan),
@@ -215,14 +222,14 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
     records: list[StartRecord] = []
     result = multi_start(train, names, starts, max_iter, records, progress)
     retried = False
-    if result.sse / max(result.n_obs, 1) > FAR_SSE_PER_SAMPLE:
+    if result.sse / max(result.n_obs, 1) > RETRY_SSE_PER_SAMPLE:
         retried = True
         first = result.sse / max(result.n_obs, 1)
         more = lhs_starts(space, names, result.values, RETRY_STARTS, 2.0, "retry")
         again = multi_start(train, names, more, max_iter, records, progress)
         if again.sse < result.sse:
             result = again
-        notes.append(f"base fit at SSE/n {first:.3g} (far above the noise level, ~1) after "
+        notes.append(f"base fit at SSE/n {first:.3g} (above the noise level, ~1) after "
                      f"{len(starts)} starts: retried from {len(more)} more, now SSE/n "
                      f"{result.sse / max(result.n_obs, 1):.3g}")
     hit = on_bounds(space, result)
