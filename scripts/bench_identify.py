@@ -36,7 +36,8 @@ each, 5 mA / 1 um noise, every second injector with the sense stage, drive
 edges on the 100 kHz acquisition grid, each exactly at its sample (the FPGA
 switches synchronously, as the measurement format's reader assumes). Cases: effect-free (N); with
 ``--effects``, each library effect at a drawn strength of 5-30 noise levels
-on its own injector, and the elastic pole stop (outside the library) at 10;
+on its own injector (``--effect-cases K``: K injectors and strengths per
+effect), and the elastic pole stop (outside the library) at 10;
 current-only copies of the first ``--current-only`` injectors. The table
 gives held-out current / lift RMS in noise levels before and after, stroke
 and R20 errors, the effects added, interval coverage of the parameters both
@@ -44,7 +45,7 @@ models share, and the wall time per case.
 
 Usage: ``scripts/bench_identify.py [--out FILE.json] [--events N] [--sweep]
 [--closed-loop EFFECT STRENGTH [--full-grid]] [--foreign N [--effects]
-[--current-only K]]``.
+[--current-only K] [--effect-cases K] [--effect-first K0]]``.
 """
 
 from __future__ import annotations
@@ -77,6 +78,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first", type=int, default=0, metavar="SEED",
                     help="with --foreign: the first injector's seed (default 0; for a run in "
                          "chunks: --foreign 10 --first 10)")
+    ap.add_argument("--effect-cases", type=int, default=1, metavar="K",
+                    help="with --effects: K cases (injector and strength) per library effect "
+                         "(default 1)")
+    ap.add_argument("--effect-first", type=int, default=0, metavar="K0",
+                    help="with --effects: the first case index per effect (default 0; the "
+                         "elastic pole stop runs only with 0; for a run in chunks)")
     ap.add_argument("--summarise", type=Path, nargs="+", metavar="JSON",
                     help="the summary of the rows of earlier --foreign runs (chunks) together")
     ns = ap.parse_args(argv)
@@ -87,11 +94,13 @@ def main(argv: list[str] | None = None) -> int:
     if ns.summarise:
         return summarise(ns.summarise, ns.out)
     if ns.foreign is not None:
-        if ns.foreign < 0:
-            print("bench_identify: --foreign must be >= 0", file=sys.stderr)
+        if ns.foreign < 0 or ns.effect_cases < 0 or ns.effect_first < 0:
+            print("bench_identify: --foreign, --effect-cases and --effect-first must be >= 0",
+                  file=sys.stderr)
             return 2
         with Watchdog():
-            return foreign(ns.foreign, ns.events, ns.effects, ns.current_only, ns.out, ns.first)
+            return foreign(ns.foreign, ns.events, ns.effects, ns.current_only, ns.out, ns.first,
+                           ns.effect_cases, ns.effect_first)
     if ns.sweep:
         with Watchdog():
             return sweep(ns.events, ns.out)
@@ -278,7 +287,8 @@ def _on_grid(spec, rate: float = 100e3):
     return on_grid(spec, rate)
 
 
-def _foreign_cases(n: int, with_effects: bool, current_only: int, first: int = 0) -> list[dict]:
+def _foreign_cases(n: int, with_effects: bool, current_only: int, first: int = 0,
+                   effect_cases: int = 1, effect_first: int = 0) -> list[dict]:
     import numpy as np
     seeds = range(first, first + n)
     cases = [{"case": f"effect-free #{k}", "seed": k, "effect": None, "levels": 0.0, "lift": True}
@@ -286,12 +296,17 @@ def _foreign_cases(n: int, with_effects: bool, current_only: int, first: int = 0
     cases += [{"case": f"current only #{k}", "seed": k, "effect": None, "levels": 0.0,
                "lift": False} for k in seeds[:max(current_only, 0)]]
     if with_effects:
-        rng = np.random.default_rng(10)
-        for j, name in enumerate(LIBRARY):
-            cases.append({"case": name, "seed": 100 + j, "effect": name,
-                          "levels": float(rng.uniform(5.0, 30.0)), "lift": True})
-        cases.append({"case": "outside: elastic pole stop", "seed": 120,
-                      "effect": "elastic_pole_stop", "levels": 10.0, "lift": True})
+        for k in range(effect_first, effect_first + effect_cases):
+            # case k of every effect: its own injectors and strengths (k = 0: the first
+            # benchmark's, seeds 100-104 and the strengths of generator 10)
+            rng = np.random.default_rng(10 + k)
+            for j, name in enumerate(LIBRARY):
+                cases.append({"case": name if k == 0 else f"{name} #{k}",
+                              "seed": 100 + j if k == 0 else 200 + 10 * k + j, "effect": name,
+                              "levels": float(rng.uniform(5.0, 30.0)), "lift": True})
+        if effect_first == 0:
+            cases.append({"case": "outside: elastic pole stop", "seed": 120,
+                          "effect": "elastic_pole_stop", "levels": 10.0, "lift": True})
     return cases
 
 
@@ -358,13 +373,14 @@ def _fmt(v, spec=".2f") -> str:
 
 
 def foreign(n: int, events: int, with_effects: bool, current_only: int,
-            out_path: Path | None, first: int = 0) -> int:
+            out_path: Path | None, first: int = 0, effect_cases: int = 1,
+            effect_first: int = 0) -> int:
     """The loop on injectors of the independent truth family (see the module docstring)."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-    cases = _foreign_cases(n, with_effects, current_only, first)
+    cases = _foreign_cases(n, with_effects, current_only, first, effect_cases, effect_first)
     rows = []
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp, Progress(
@@ -441,6 +457,10 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         "interval_method": next((r["interval_method"] for r in free if r.get("interval_method")), ""),
         "library_cases": len(lib), "library_named_right": len(named),
         "library_cut_3x": sum((r.get("where_cut") or 0) >= 3 for r in named),
+        "library_by_effect": {e: {"cases": sum(r["effect"] == e for r in lib),
+                                  "named_right": sum(r["effect"] == e for r in named),
+                                  "cut": [r.get("where_cut") for r in lib if r["effect"] == e]}
+                              for e in LIBRARY if any(r["effect"] == e for r in lib)},
         "outside_cases": len(out), "outside_claimed": sum(bool(r["added"]) for r in out),
         "current_only": len(cur),
         "current_only_named_unidentified": sum(bool(r["not_identified"] or r["poorly_identified"])
@@ -464,6 +484,9 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         f"{_fmt(s['median_half_width_pct'], '.1f')} % of the value ({s['interval_method'] or '-'})",
         f"library effects named right: {s['library_named_right']}/{s['library_cases']} "
         f"(cut >= 3x where it shows: {s['library_cut_3x']})",
+        *(f"  {e}: named right {v['named_right']}/{v['cases']}, cut where it shows "
+          + ", ".join(_fmt(c, '.2g') + "x" if c is not None else "-" for c in v["cut"])
+          for e, v in s["library_by_effect"].items()),
         f"outside the library: claimed {s['outside_claimed']}/{s['outside_cases']}",
         f"current only: {s['current_only_named_unidentified']}/{s['current_only']} name "
         "parameters they cannot identify",
