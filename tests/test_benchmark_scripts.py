@@ -57,6 +57,33 @@ def test_bench_identify_speed_mode_runs_the_loop_it_times(tmp_path):
     assert b["starts_tried"] >= 3 and b["cpu_s"] > 0 and b["wall_s"] > 0
 
 
+def test_bench_identify_effect_cases_are_distinct_and_keep_the_first_run(tmp_path):
+    """--effect-cases K: K injectors and strengths per library effect; case 0 is the first
+    benchmark's (seeds 100-104), chunks (--effect-first) give the same cases as one run."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_identify_cases",
+                                                  REPO / "scripts" / "bench_identify.py")
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    one = bench._foreign_cases(0, True, 0)
+    three = bench._foreign_cases(0, True, 0, effect_cases=3)
+    lib = [c for c in three if c["effect"] in bench.LIBRARY]
+    assert [c["seed"] for c in one if c["effect"] in bench.LIBRARY] == list(range(100, 105))
+    assert [c for c in one if c["effect"] in bench.LIBRARY] == lib[:5]
+    assert len(lib) == 15 and len({c["seed"] for c in three}) == len(three)
+    assert all(5.0 <= c["levels"] <= 30.0 for c in lib)
+    assert sum(c["effect"] == "elastic_pole_stop" for c in three) == 1
+    chunks = [c for k in range(3) for c in bench._foreign_cases(0, True, 0, effect_cases=1,
+                                                               effect_first=k)]
+    assert sorted(map(str, chunks)) == sorted(map(str, three))
+    run = subprocess.run([sys.executable, str(REPO / "scripts" / "bench_identify.py"),
+                          "--foreign", "0", "--effects", "--effect-cases", "-1"],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert run.returncode == 2 and "must be >= 0" in run.stderr
+
+
 def test_bench_observer_scatter_writes_its_summary(tmp_path):
     """``bench_observer.py --scatter 1`` (two cycles): the default-plant
     keys stay, and the scatter summary and the injector's numbers are in
