@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from scripts_module import load_script
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -39,13 +40,7 @@ def test_bench_step_refuses_bad_counts():
 def test_bench_identify_speed_mode_runs_the_loop_it_times(tmp_path):
     """scripts/bench_identify.py's default mode on 3 events (it had fallen behind the
     pipeline's stages once: an import of a removed function, found only by hand)."""
-    import importlib.util
-
-    script = REPO / "scripts" / "bench_identify.py"
-    spec = importlib.util.spec_from_file_location("bench_identify_script", script)
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_script("bench_identify")
     out = tmp_path / "speed.json"
     assert bench.main(["--events", "3", "--out", str(out)]) == 0
     d = json.loads(out.read_text())
@@ -60,13 +55,7 @@ def test_bench_identify_speed_mode_runs_the_loop_it_times(tmp_path):
 def test_bench_identify_effect_cases_are_distinct_and_keep_the_first_run(tmp_path):
     """--effect-cases K: K injectors and strengths per library effect; case 0 is the first
     benchmark's (seeds 100-104), chunks (--effect-first) give the same cases as one run."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_identify_cases",
-                                                  REPO / "scripts" / "bench_identify.py")
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_script("bench_identify")
     one = bench._foreign_cases(0, True, 0)
     three = bench._foreign_cases(0, True, 0, effect_cases=3)
     lib = [c for c in three if c["effect"] in bench.LIBRARY]

@@ -10,7 +10,6 @@ Fast: everything here runs in a few seconds (the C compile is the slowest part).
 from __future__ import annotations
 
 import csv
-import importlib.util
 import itertools
 import json
 import math
@@ -36,6 +35,7 @@ from cng_contract import (
     message_attr,
 )
 from cng_contract.enums import ENUM_SIGNALS
+from scripts_module import load_script
 
 REPO = Path(__file__).resolve().parent.parent
 DBC_PATH = REPO / "dbc" / "cng_injector.dbc"
@@ -631,14 +631,8 @@ def test_policies_one_codec_clamp_or_raise_raw_or_labels():
 # --------------------------------------------------------------------------- bus load
 
 def _bus_load_module():
-    """scripts/bus_load.py imported by path (scripts/ is not a package)."""
-    name = "cng_scripts_bus_load"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, BUS_LOAD_PATH)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module  # dataclasses resolve annotations through sys.modules
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+    """scripts/bus_load.py as a module."""
+    return load_script("bus_load")
 
 
 def test_frame_bits_formula():

@@ -10,21 +10,13 @@ manual flags) and decision strings exactly.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from scripts_module import load_script
 
-_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "record_ecu_reference.py"
-_NAME = "cng_scripts_record_ecu_reference"
-if _NAME not in sys.modules:
-    _spec = importlib.util.spec_from_file_location(_NAME, _SCRIPT)
-    sys.modules[_NAME] = importlib.util.module_from_spec(_spec)  # dataclasses need it there
-    _spec.loader.exec_module(sys.modules[_NAME])
-ref = sys.modules[_NAME]
+ref = load_script("record_ecu_reference")
 
 RTOL = 1e-9
 ATOL = 1e-15          # energies of a needle at rest are ~1e-12 and below

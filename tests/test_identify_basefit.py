@@ -17,7 +17,6 @@ independent truth of ``tests/truth_injector``), 12 events, 5 mA / 1 um.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -30,18 +29,13 @@ from bench_tool.identify.fit import Progress
 from bench_tool.identify.model import make_space
 from bench_tool.identify.pipeline import (IdentifyOptions, fit_paper_model, identify,
                                           initialise_space, prepare)
+from scripts_module import load_script
 
-ROOT = Path(__file__).resolve().parent.parent
 OPTIONS = IdentifyOptions(progress=False, candidates=())
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_identify_basefit",
-                                                  ROOT / "scripts" / "bench_identify.py")
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
+    return load_script("bench_identify")
 
 
 @pytest.fixture(scope="module")

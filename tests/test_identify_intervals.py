@@ -20,9 +20,7 @@ quantile) and shows they fail on the same data.
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 from scipy import stats
@@ -32,8 +30,8 @@ from bench_tool.identify.fit import (CONSIDER_METHOD, INTERVAL_METHOD, MIN_CLUST
                                      cluster_covariance, covariance, parameter_covariance)
 from bench_tool.identify.metrics import effective_n_pooled
 from bench_tool.identify.pipeline import IdentifyOptions, identify
+from scripts_module import load_script
 
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def _old_se(J: np.ndarray, res: Residual) -> np.ndarray:
@@ -98,12 +96,7 @@ def test_few_events_fall_back_to_the_classical_covariance():
 
 def _bench():
     """``scripts/bench_identify.py`` as a module (its SHARED map and its event grid)."""
-    spec = importlib.util.spec_from_file_location("bench_identify_shared",
-                                                  ROOT / "scripts" / "bench_identify.py")
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
+    return load_script("bench_identify")
 
 
 def test_intervals_cover_the_independent_truth_where_the_old_ones_did_not(tmp_path):

@@ -3,7 +3,6 @@ a 2-worker LocalCluster gives the serial tables and maps bit for bit."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -15,16 +14,14 @@ from ecu_emulator.controller.lookup_table import LUTGrid
 from ecu_emulator.plant import DrivePattern, OperatingPoint, default_injector
 from ecu_emulator.studies.engine import EngineConfig, open_client
 from ecu_emulator.studies.landscape import sweep, sweep_study
+from scripts_module import load_script
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
 
 def _script(name: str):
-    spec = importlib.util.spec_from_file_location(f"_script_{name}", REPO / "scripts" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(name)
 
 
 @pytest.fixture(scope="module")
