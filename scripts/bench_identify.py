@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         "events": ns.events, "samples": n_samples, "sample_rate_hz": 100e3,
         "free_parameters": len(res.names), "cpu_count": os.cpu_count(),
         "fit_s": round(t_fit, 2), "fit_nfev": res.nfev, "fit_njev": res.njev,
-        "fit_sse_per_sample": res.sse / res.n_obs,
+        "fit_sse_per_sample": res.sse_per_sample,
         "identify_s": round(t_identify, 2), "identify_added_effects": result.added_effects,
         "target_s": TARGET_S, "fit_within_target": t_fit <= TARGET_S,
         # the loop's own base fit (several starts, on its training events)

@@ -55,7 +55,7 @@ def _base_fit(tmp_path: Path, name: str, inj, specs):
 
 
 def _sse_n(base) -> float:
-    return base.state.fit.sse / base.state.fit.n_obs
+    return base.state.fit.sse_per_sample
 
 
 def test_events_rounded_once_more_fit_to_the_same_level(tmp_path, injector0):

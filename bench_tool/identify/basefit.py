@@ -117,7 +117,7 @@ class BaseFit:
 
     @property
     def sse_per_sample(self) -> float:
-        return self.fit.sse / max(self.fit.n_obs, 1)
+        return self.fit.sse_per_sample
 
     @property
     def far_from_noise(self) -> bool:
@@ -222,16 +222,16 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
     records: list[StartRecord] = []
     result = multi_start(train, names, starts, max_iter, records, progress)
     retried = False
-    if result.sse / max(result.n_obs, 1) > RETRY_SSE_PER_SAMPLE:
+    first = result.sse_per_sample
+    if first > RETRY_SSE_PER_SAMPLE:
         retried = True
-        first = result.sse / max(result.n_obs, 1)
         more = lhs_starts(space, names, result.values, RETRY_STARTS, 2.0, "retry")
         again = multi_start(train, names, more, max_iter, records, progress)
         if again.sse < result.sse:
             result = again
         notes.append(f"base fit at SSE/n {first:.3g} (above the noise level, ~1) after "
                      f"{len(starts)} starts: retried from {len(more)} more, now SSE/n "
-                     f"{result.sse / max(result.n_obs, 1):.3g}")
+                     f"{result.sse_per_sample:.3g}")
     hit = on_bounds(space, result)
     for _ in range(MAX_WIDENINGS):
         grown = [n for n, side in hit.items() if widen(space, n, side, PHYSICAL_LIMITS)]
@@ -248,8 +248,8 @@ def fit_base(train: Objective, names: Sequence[str], max_iter: int = 40,
     for name in hit:
         result.ci95.pop(name, None)
         result.se_rel.pop(name, None)
-    if result.sse / max(result.n_obs, 1) > FAR_SSE_PER_SAMPLE:
-        notes.append(f"the base fit ends at SSE/n {result.sse / max(result.n_obs, 1):.3g}, far "
+    if result.sse_per_sample > FAR_SSE_PER_SAMPLE:
+        notes.append(f"the base fit ends at SSE/n {result.sse_per_sample:.3g}, far "
                      f"above the noise level (~1), from {len(records)} starts: the paper's "
                      "model does not fit these data, or the fit did not find its minimum; "
                      "effects added to it may stand in for that")
@@ -295,7 +295,7 @@ def multi_start(train: Objective, names: Sequence[str], starts: Mapping[str, Map
     for label, st in starts.items():
         got = fit(train, names, start=st, max_iter=SHORT_ITER, progress=progress,
                   label=f"fit: paper's model from {label}")
-        rec = StartRecord(label, got.sse / max(got.n_obs, 1))
+        rec = StartRecord(label, got.sse_per_sample)
         records.append(rec)
         short.append((got, rec))
     short.sort(key=lambda pair: pair[0].sse)
@@ -305,7 +305,7 @@ def multi_start(train: Objective, names: Sequence[str], starts: Mapping[str, Map
                    label=f"fit: paper's model, polishing the start from {rec.label}")
         if done.sse > got.sse:
             done = got
-        rec.polished_sse_per_sample = done.sse / max(done.n_obs, 1)
+        rec.polished_sse_per_sample = done.sse_per_sample
         if best is None or done.sse < best.sse:
             best = done
     assert best is not None

@@ -211,6 +211,11 @@ class FitResult:
     def sse(self) -> float:
         return 2.0 * self.cost
 
+    @property
+    def sse_per_sample(self) -> float:
+        """SSE per observation: noise-normalised residuals give ~1 at the noise level."""
+        return self.sse / max(self.n_obs, 1)
+
 
 class Progress:
     """Progress bar of fits (rich), on stderr; silent when ``enabled`` is False."""

@@ -169,7 +169,7 @@ class IdentifyResult:
 
 def _fit_summary(f: FitResult) -> dict:
     return {"free": list(f.names), "nfev": f.nfev, "njev": f.njev, "success": f.success,
-            "message": f.message, "sse_per_sample": f.sse / max(f.n_obs, 1), "n_obs": f.n_obs,
+            "message": f.message, "sse_per_sample": f.sse_per_sample, "n_obs": f.n_obs,
             "n_eff": f.n_eff, "aic": f.aic, "bic": f.bic, "wall_s": f.wall_s,
             "interval_method": f.interval_method, "interval_quantile": f.quantile,
             "considered": list(f.considered)}

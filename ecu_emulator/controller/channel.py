@@ -97,6 +97,8 @@ KEY_ON_WINDOW_S = 6e-3
 
 #: The two stops of one injector: (name used by the Ecu API, table stop, energy stop).
 STOPS = (("opening", Stop.OPENING, "pole"), ("closing", Stop.CLOSING, "seat"))
+#: A stop's index in the (opening, closing) pairs of the configuration.
+STOP_INDEX = {name: k for k, (name, _, _) in enumerate(STOPS)}
 
 
 def default_table_path() -> Path:
@@ -571,14 +573,13 @@ class CylinderController:
         self._onset_offset: dict[str, float | None] = {"opening": None, "closing": None}
         self._onset_hist: dict[str, deque] = {"opening": deque(maxlen=5),
                                               "closing": deque(maxlen=5)}
-        # Where this cylinder has seen clean onsets (known points), and, at
-        # the last one, its expected onset [s] and that onset's offset from
-        # the calibrated table [s] with the table's pressure sensitivity
-        # [s/bar] there (what a reinitialisation carries to a new point).
+        # Where this cylinder has seen clean onsets (known points), and the
+        # last one with its expected onset [s] there (what a
+        # reinitialisation carries to a new point, see _carry_onset).
         self._visited: dict[str, deque] = {"opening": deque(maxlen=64),
                                            "closing": deque(maxlen=64)}
-        self._seen: dict[str, tuple[float, float, float] | None] = {"opening": None,
-                                                                     "closing": None}
+        self._seen: dict[str, tuple[float, tuple[float, float, float]] | None] = {
+            "opening": None, "closing": None}
         self._mode = ControlMode(mode)
         self._manual: PulsePatternUs | None = None
         self._frozen = False              # safe state: optimisers frozen, table only
@@ -717,11 +718,11 @@ class CylinderController:
         (``onset_width_factor``); such a stop's energy is not told to its
         optimiser (see ChannelConfig.onset_margin_s)."""
         y = {"opening": np.array(yo, float), "closing": np.array(yc, float)}
-        for k, (name, st) in enumerate(self._stops.items()):
+        for name, st in self._stops.items():
             st.margin_event = st.margin_s > 0.0
             if st.margin_event:
                 y[name][0] -= st.margin_s
-                y[name][1] *= self.config.onset_width_factor[k]
+                y[name][1] *= self.config.onset_width_factor[STOP_INDEX[name]]
         return _pattern_us(y["opening"], y["closing"])
 
     def _onset_probes(self, pat: PulsePatternUs) -> PulsePatternUs:
@@ -777,8 +778,8 @@ class CylinderController:
         self.temperature.seed(theta)
         self._op = (self._op[0], self._op[1], self.temperature.estimate_C)
         self._keyed_on = True
-        for k, st in enumerate(self._stops.values()):
-            st.margin_s = self.config.onset_margin_s[k]
+        for name, st in self._stops.items():
+            st.margin_s = self.config.onset_margin_s[STOP_INDEX[name]]
         return theta
 
     def observe_operating_point(self, u_supply_V: float, p_gas_bar: float) -> None:
@@ -882,9 +883,7 @@ class CylinderController:
         expected onset's offset from the calibrated table is what a move to
         a new point carries (see ChannelConfig.known_point_tol)."""
         op = self._op
-        on = self.onset_s(stop)
-        self._seen[stop] = (on, on - self.table.calibrated_onset_s(op, stop),
-                            self.table.onset_per_bar_s(op, stop))
+        self._seen[stop] = (self.onset_s(stop), op)
         visited = self._visited[stop]
         tol = self.config.known_point_tol
         half = (0.5 * tol[0], 0.5 * tol[1], 0.5 * tol[2])
@@ -907,15 +906,18 @@ class CylinderController:
         seen = self._seen[stop]
         if seen is None or self._known_point(stop):
             return
-        on_seen, dev_s, per_bar_seen = seen
+        on_seen, op_seen = seen
+        # The calibrated table does not learn: its values at op_seen are
+        # what they were when the onset was seen.
+        dev_s = on_seen - self.table.calibrated_onset_s(op_seen, stop)
+        per_bar_seen = self.table.onset_per_bar_s(op_seen, stop)
         per_bar = self.table.onset_per_bar_s(self._op, stop)
         ratio = per_bar / per_bar_seen if abs(per_bar_seen) > 1e-6 else 1.0
         if not 0.25 <= ratio <= 4.0:
             ratio = 1.0                    # a sign change or a clamped edge: no scaling
         expected = self.table.calibrated_onset_s(self._op, stop) + dev_s * ratio
         self._onset_offset[stop] = expected - self.table.nominal_onset_s(self._op, stop)
-        k = 0 if stop == "opening" else 1
-        self._stops[stop].margin_s = min(self.config.onset_margin_s[k],
+        self._stops[stop].margin_s = min(self.config.onset_margin_s[STOP_INDEX[stop]],
                                          self.config.onset_margin_rel * abs(expected - on_seen))
 
     def _after_tell(self, st: _StopState, w: float) -> None:

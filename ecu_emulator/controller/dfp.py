@@ -396,8 +396,7 @@ class DFPConfig:
       coordinate up by at most this fraction of ``max_step`` (down by up
       to ``max_step``).
     * ``noise_rel`` [1]: a prior of the noise relative to the level, the
-      standard deviation at least ``noise_rel * best_W`` (``noise_rel_floor``
-      True) or until the hold measured it (False). Where the noise grows
+      standard deviation at least ``noise_rel * best_W``. Where the noise grows
       with the energy (ripple, cliff hits), a fixed ``noise_sigma`` is too
       small above the optimum and too large at it.
     * ``accept_sigmas`` [1]: a point other than the best becomes the best
@@ -405,9 +404,6 @@ class DFPConfig:
       lower (:meth:`DFPOptimiser.noise_estimate`). The start pattern (the
       table's) is the incumbent: moves that gain less than the noise are
       not kept, and the hold returns to it.
-    * ``stop_without_gain``: a line search none of whose trials beat the
-      incumbent by that margin ends the search in the hold (measured on
-      the plant: mixed, so off in the channel's tuning).
     * ``hold_offset`` [unit], per coordinate: a search that moved from
       where it started holds this far from its best measured point (a
       landscape whose expected minimum lies beside the minimum of single
@@ -464,9 +460,7 @@ class DFPConfig:
     fd_step_range: tuple[float, float] = (0.5, 2.0)
     fd_up_fraction: tuple[float, float] = (1.0, 1.0)
     up_fraction: tuple[float, float] = (1.0, 1.0)
-    stop_without_gain: bool = False
     noise_rel: float = 0.0
-    noise_rel_floor: bool = True
     accept_sigmas: float = 0.0
     hold_confirm: bool = True
     hold_offset: tuple[float, float] = (0.0, 0.0)
@@ -735,6 +729,10 @@ class DFPOptimiser:
         self._scale = np.asarray(self._cfg.scale_s, float)
         self._mode = SearchMode(mode)
         self._lo, self._hi = self._scaled_box(bounds)
+        cfg = self._cfg
+        #: coordinates whose + side is the cliff (a shortened probe or step)
+        self._cliff = tuple(i for i in range(2)
+                            if cfg.fd_up_fraction[i] < 1.0 or cfg.up_fraction[i] < 1.0)
         self.n_measurements = 0
         self.n_invalid = 0
         self.n_takebacks = 0
@@ -1193,14 +1191,11 @@ class DFPOptimiser:
         configured prior and the estimate from the held pattern's repeated
         measurements, ``median |W_k - W_(k-1)| / (0.6745 sqrt 2)`` over the
         last 64 differences (0 while fewer than 5 are known), and
-        ``noise_rel * best_W`` (always, or until then: ``noise_rel_floor``)."""
+        ``noise_rel * best_W``."""
         cfg = self._cfg
+        est = 0.0
         if len(self._noise_diffs) >= 5:
             est = _median(self._noise_diffs) / (0.6745 * math.sqrt(2.0))
-            if not cfg.noise_rel_floor:
-                return max(cfg.noise_sigma, est)
-        else:
-            est = 0.0
         rel = cfg.noise_rel * self._best_f if math.isfinite(self._best_f) else 0.0
         return max(cfg.noise_sigma, est, rel)
 
@@ -1383,11 +1378,6 @@ class DFPOptimiser:
             self._enter_hold()
             return
         lam_b, f_b = ls.best_measured()
-        if self._cfg.stop_without_gain and not self._gains(f_b, self._clip(self._z + lam_b * self._d)):
-            # No trial beat the incumbent by more than the noise: what the
-            # search could still find is not worth its probes here.
-            self._enter_hold()
-            return
         self._ls_best = (self._clip(self._z + lam_b * self._d), f_b) if lam_b > 0 else None
         z_new = self._clip(self._z + ls.lam_star * self._d)
         self._iteration += 1
@@ -1410,11 +1400,6 @@ class DFPOptimiser:
                 return
         self._start_gradient(DFPState.GRADIENT)
 
-    def _cliff_coords(self) -> list[int]:
-        """Coordinates whose + side is the cliff (a shortened probe or step)."""
-        cfg = self._cfg
-        return [i for i in range(2) if cfg.fd_up_fraction[i] < 1.0 or cfg.up_fraction[i] < 1.0]
-
     def _gains(self, W: float, z: np.ndarray | None = None) -> bool:
         """``W`` (measured at ``z``) beats the incumbent (the best point, at
         first the start pattern) by more than ``accept_sigmas`` noise
@@ -1424,14 +1409,14 @@ class DFPOptimiser:
             return True
         sigmas = self._cfg.accept_sigmas
         if (self._cfg.cliff_accept_sigmas is not None and z is not None and
-                any(z[i] > self._best_z[i] + 1e-9 for i in self._cliff_coords())):
+                any(z[i] > self._best_z[i] + 1e-9 for i in self._cliff)):
             sigmas = self._cfg.cliff_accept_sigmas
         return W < self._best_f - sigmas * self.noise_estimate()
 
     def _cliff_cap(self, i: int, reach: float) -> float:
         """Highest value of coordinate ``i`` a probe or trial of ``reach``
         units may take (see DFPConfig.cliff_reach_from_best)."""
-        if self._cfg.cliff_reach_from_best and i in self._cliff_coords():
+        if self._cfg.cliff_reach_from_best and i in self._cliff:
             return min(self._hi[i], self._best_z[i] + reach)
         return self._hi[i]
 
