@@ -17,15 +17,19 @@ parameter. Testing it:
    (:func:`noise_test`), a Diebold-Mariano test of the per-sample squared
    errors (reported), and the change of BIC / AIC on the training data.
 
-:func:`accept` is the rule: gain >= ``min_gain``, noise-test p-value <
-``alpha`` and BIC lower. An effect that fails any of them is not added.
+:func:`verdict` is the rule (used by :func:`accept`, :func:`rejudge` and
+:func:`compare`): gain >= ``min_gain``, noise-test p-value < ``alpha``, BIC
+lower, and the candidate removes at least ``min_misfit_share`` of the held-out
+misfit above the noise (:func:`misfit_share`). An effect that fails any of
+them is not added; one that fails only the last is a *partial* candidate: it
+explains part of the misfit, the rest is something else.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 from scipy import stats
@@ -36,6 +40,10 @@ from .fit import FitResult, Objective, Progress, Residual, fit, information_crit
 from .metrics import diebold_mariano, effective_n_pooled
 
 SCAN = (0.1, 0.3, 0.6, 1.0, 2.0)   #: start strengths, multiples of the typical range's top
+
+#: An effect is added only when it removes at least this share of the held-out misfit above
+#: the noise (:func:`misfit_share`, pooled over current and lift). MEASURED_PLACEHOLDER
+MIN_MISFIT_SHARE = 0.5
 
 
 @dataclass
@@ -60,6 +68,12 @@ class CandidateResult:
     delta_aic: float
     accepted: bool = False
     reason: str = ""
+    #: share of the held-out misfit above the noise it removes (:func:`misfit_share`)
+    misfit_share: float = math.nan
+    misfit_share_current: float = math.nan
+    misfit_share_lift: float | None = None
+    #: passed every test but :data:`MIN_MISFIT_SHARE`: explains only part of the misfit
+    partial: bool = False
     fit: FitResult | None = field(default=None, repr=False)
     val_residual: Residual | None = field(default=None, repr=False)
 
@@ -73,11 +87,46 @@ class CandidateOptions:
     max_iter: int = 15
     min_gain: float = 0.05
     alpha: float = 0.01
+    min_misfit_share: float = MIN_MISFIT_SHARE
 
 
 def losses(res: Residual) -> list[np.ndarray]:
     """Per-sample squared normalised residuals, one array per event and channel."""
     return [s * s for s in res.current + res.lift if s.size]
+
+
+def excess(res: Residual) -> tuple[float, float | None]:
+    """Held-out SSE above the noise's expectation, (current, lift or None without lift).
+
+    The residual is normalised by the noise level, so white noise alone has an
+    expected SSE of one per sample.
+    """
+    cur = sum(float(c @ c) - c.size for c in res.current)
+    lifts = [x for x in res.lift if x.size]
+    lift = sum(float(x @ x) - x.size for x in lifts) if lifts else None
+    return cur, lift
+
+
+def _share(before: float, after: float) -> float:
+    return (before - after) / before if before > 0 else math.nan
+
+
+@dataclass(frozen=True)
+class MisfitShare:
+    """How much of a model's held-out misfit above the noise another model removes."""
+
+    total: float                 #: pooled over the channels (the rule's number)
+    current: float
+    lift: float | None
+
+
+def misfit_share(before: Residual, after: Residual) -> MisfitShare:
+    """Share of ``before``'s held-out excess (:func:`excess`) that ``after`` removes (nan
+    where ``before`` has none): 1 - excess_after / excess_before, pooled and per channel."""
+    (c0, x0), (c1, x1) = excess(before), excess(after)
+    total = _share(c0 + (x0 or 0.0), c1 + (x1 or 0.0))
+    lift = _share(x0, x1) if x0 is not None and x1 is not None else None
+    return MisfitShare(total, _share(c0, c1), lift)
 
 
 def noise_test(res_a: Residual, res_b: Residual) -> tuple[float, float]:
@@ -167,6 +216,7 @@ def test_candidate(name: str, round_no: int, train: Objective, val: Objective,
     gain = 1.0 - val_sse / current_val.sse if current_val.sse > 0 else 0.0
     dm, p = diebold_mariano(losses(current_val), losses(val_res))
     nz, np_ = noise_test(current_val, val_res)
+    share = misfit_share(current_val, val_res)
     n = res.n_obs
     n_eff = res.n_eff
     _, bic_c = information_criteria(res.sse, n, n_eff, 1)
@@ -177,51 +227,76 @@ def test_candidate(name: str, round_no: int, train: Objective, val: Objective,
         name=name, round=round_no, strength=res.values[key], ci95=res.ci95[key],
         unit=space.specs[key].unit, key_params=tuple(keys), score=score, train_sse=res.sse,
         val_sse=val_sse, val_gain=gain, noise_z=nz, noise_p=np_, dm_stat=dm, dm_p=p, delta_bic=bic_c - bic_0,
-        delta_aic=aic_c - aic_0, fit=res, val_residual=val_res)
+        delta_aic=aic_c - aic_0, misfit_share=share.total, misfit_share_current=share.current,
+        misfit_share_lift=share.lift, fit=res, val_residual=val_res)
 
 
-def accept(c: CandidateResult, opts: CandidateOptions) -> tuple[bool, str]:
-    """The rule for adding an effect; returns (accepted, reason)."""
-    if not math.isfinite(c.val_gain) or c.val_gain < opts.min_gain:
-        return False, (f"held-out SSE {'+' if c.val_gain < 0 else '-'}{abs(100 * c.val_gain):.1f} %: "
-                       f"below the {100 * opts.min_gain:.0f} % needed")
-    if not (c.noise_p < opts.alpha):
-        return False, f"held-out gain not significant against the noise (p = {c.noise_p:.2g})"
-    if not c.delta_bic < 0:
-        return False, f"BIC does not fall (dBIC = {c.delta_bic:+.1f})"
-    if c.strength <= 0:
-        return False, "fitted strength is 0"
-    return True, (f"held-out SSE -{100 * c.val_gain:.1f} %, noise test p = {c.noise_p:.2g}, "
-                  f"dBIC = {c.delta_bic:+.1f}")
+class Verdict(NamedTuple):
+    """The rule's answer: added or not, why (in words), and whether the candidate is partial
+    (it passed every test but explains too small a share of the misfit)."""
+
+    ok: bool
+    reason: str
+    partial: bool = False
+
+
+def verdict(gain: float, p: float, delta_bic: float, share: MisfitShare,
+            opts: CandidateOptions) -> Verdict:
+    """The rule for adding an effect (module docstring); one implementation for
+    :func:`accept`, :func:`rejudge` and :func:`compare`."""
+    if not math.isfinite(gain) or gain < opts.min_gain:
+        return Verdict(False, f"held-out SSE {'+' if gain < 0 else '-'}{abs(100 * gain):.1f} %: "
+                              f"below the {100 * opts.min_gain:.0f} % needed")
+    if not p < opts.alpha:
+        return Verdict(False, f"held-out gain not significant against the noise (p = {p:.2g})")
+    if not delta_bic < 0:
+        return Verdict(False, f"BIC does not fall (dBIC = {delta_bic:+.1f})")
+    removes = _share_words(share)
+    if not share.total >= opts.min_misfit_share:
+        if not math.isfinite(share.total):
+            return Verdict(False, "the held-out residual is not above the noise: nothing to explain")
+        return Verdict(False, f"removes only {removes}; {100 * opts.min_misfit_share:.0f} % "
+                              "needed: the misfit is something else", partial=True)
+    return Verdict(True, f"held-out SSE -{100 * gain:.1f} %, removes {removes}, noise test "
+                         f"p = {p:.2g}, dBIC = {delta_bic:+.1f}")
+
+
+def _share_words(share: MisfitShare) -> str:
+    def pct(v: float) -> str:
+        return f"{100 * v:.0f} %" if math.isfinite(v) else "-"
+    lift = f", lift {pct(share.lift)}" if share.lift is not None else ""
+    return (f"{pct(share.total)} of the held-out misfit above the noise "
+            f"(current {pct(share.current)}{lift})")
+
+
+def accept(c: CandidateResult, opts: CandidateOptions) -> Verdict:
+    """:func:`verdict` for a tested candidate (and a fitted strength above 0)."""
+    share = MisfitShare(c.misfit_share, c.misfit_share_current, c.misfit_share_lift)
+    v = verdict(c.val_gain, c.noise_p, c.delta_bic, share, opts)
+    if (v.ok or v.partial) and c.strength <= 0:
+        return Verdict(False, "fitted strength is 0")
+    return v
 
 
 def rejudge(c: CandidateResult, current: FitResult, current_val: Residual,
-            opts: CandidateOptions) -> tuple[bool, str]:
-    """Apply :func:`accept` to candidate ``c`` against another (better) current model."""
+            opts: CandidateOptions) -> Verdict:
+    """:func:`verdict` for candidate ``c`` against another (better) current model."""
     gain = 1.0 - c.val_sse / current_val.sse if current_val.sse > 0 else 0.0
-    nz, np_ = noise_test(current_val, c.val_residual)
+    _, p = noise_test(current_val, c.val_residual)
     n, n_eff = c.fit.n_obs, c.fit.n_eff
     _, bic_c = information_criteria(c.train_sse, n, n_eff, 1)
     _, bic_0 = information_criteria(current.sse, n, n_eff, 0)
-    probe = CandidateResult(**{**c.__dict__, "val_gain": gain, "noise_z": nz, "noise_p": np_,
-                               "delta_bic": bic_c - bic_0})
-    return accept(probe, opts)
+    return verdict(gain, p, bic_c - bic_0, misfit_share(current_val, c.val_residual), opts)
 
 
 def compare(with_state, without_state, extra_params: int,
-            opts: CandidateOptions) -> tuple[bool, str]:
-    """The rule of :func:`accept` for two fitted models (``.fit`` and ``.val_residual``):
-    does the one with ``extra_params`` more parameters pay on held-out data?"""
+            opts: CandidateOptions) -> Verdict:
+    """:func:`verdict` for two fitted models (``.fit`` and ``.val_residual``): does the one
+    with ``extra_params`` more parameters pay on held-out data?"""
     f1, f0 = with_state.fit, without_state.fit
     r1, r0 = with_state.val_residual, without_state.val_residual
     gain = 1.0 - r1.sse / r0.sse if r0.sse > 0 else 0.0
     _, p = noise_test(r0, r1)
     _, bic_1 = information_criteria(f1.sse, f1.n_obs, f1.n_eff, extra_params)
     _, bic_0 = information_criteria(f0.sse, f1.n_obs, f1.n_eff, 0)
-    if not (gain >= opts.min_gain):
-        return False, f"held-out SSE {-100 * gain:+.1f} %"
-    if not p < opts.alpha:
-        return False, f"held-out gain not significant (p = {p:.2g})"
-    if not bic_1 < bic_0:
-        return False, f"dBIC = {bic_1 - bic_0:+.1f}"
-    return True, f"held-out SSE {-100 * gain:+.1f} %, p = {p:.2g}, dBIC = {bic_1 - bic_0:+.1f}"
+    return verdict(gain, p, bic_1 - bic_0, misfit_share(r0, r1), opts)

@@ -9,8 +9,11 @@ single event, the last third of its record (a time split: the model is
 fitted on the first two thirds and must predict the rest).
 
 Stopping rules (no false discoveries): a candidate is added only when it
-lowers the held-out SSE by ``min_gain`` *and* significantly (Diebold-Mariano
-p < ``alpha``) *and* lowers BIC; no candidate is tried once the held-out
+lowers the held-out SSE by ``min_gain`` *and* significantly (noise test
+p < ``alpha``) *and* lowers BIC *and* removes a substantial share of the
+held-out misfit above the noise (:func:`.candidates.verdict`); a candidate
+that fails only the last is reported as the best partial one and the result
+stays unexplained; no candidate is tried once the held-out
 residual is within ``NOISE_RATIO`` of the noise level in every channel
 (nothing left to explain).
 """
@@ -28,7 +31,7 @@ import numpy as np
 from ecu_emulator.plant import EFFECTS
 
 from .assess import Assessment, _clean, assess
-from .candidates import (CandidateOptions, CandidateResult, accept, compare, rejudge,
+from .candidates import (CandidateOptions, CandidateResult, Verdict, accept, compare, rejudge,
                          scan_strength, test_candidate)
 from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, score_tests
 from .events import EventSetup, OffStage, setup_event
@@ -108,6 +111,8 @@ class IdentifyResult:
     where_it_showed: PhaseComparison | None = None
     #: the base fit's starts (:attr:`BaseStage.starts`)
     base_fit: dict = field(default_factory=dict)
+    #: the best partial candidate of the last round (:func:`best_partial`), if any
+    partial_candidate: str | None = None
 
     def parameter_table(self, state: ModelState) -> dict[str, dict]:
         sp, f = state.space, state.fit
@@ -145,6 +150,7 @@ class IdentifyResult:
             "after_train": after.train_assessment.to_dict() if after.train_assessment else None,
             "unexplained": bool(self.unexplained),
             "unexplained_reason": self.unexplained_reason,
+            "partial_candidate": self.partial_candidate,
             "stop_reason": self.stop_reason,
             "not_identified": self.not_identified,
             "poorly_identified": self.poorly_identified,
@@ -458,7 +464,7 @@ def test_candidates(names: Sequence[str], round_no: int, current: ModelState, da
         if report_only:
             c.accepted, c.reason = False, "not tried for adding: residual already at the noise level"
         else:
-            c.accepted, c.reason = accept(c, opts.candidate)
+            c.accepted, c.reason, c.partial = accept(c, opts.candidate)
         out.append(c)
     return out
 
@@ -483,12 +489,14 @@ def control_fit(best: CandidateResult, search: Search, data: LoopData, opts: Ide
     if not search.added:
         search.before = state          # the paper's model, at its best fit found
     search.current = state
-    ok, why = rejudge(best, ctrl, state.val_residual, opts.candidate)
-    if not ok:
-        best.accepted = False
-        best.reason = (f"the model without it, refitted from its solution, does as well "
-                       f"({why}): a better fit, not the effect")
-    return ok
+    v = rejudge(best, ctrl, state.val_residual, opts.candidate)
+    if not v.ok:
+        best.accepted, best.partial = False, v.partial
+        best.reason = (f"against the model without it, refitted from its solution: {v.reason}"
+                       if v.partial else
+                       f"the model without it, refitted from its solution, does as well "
+                       f"({v.reason}): a better fit, not the effect")
+    return v.ok
 
 
 def refit_with(best: CandidateResult, search: Search, base: BaseStage, data: LoopData,
@@ -524,10 +532,10 @@ def refit_with(best: CandidateResult, search: Search, base: BaseStage, data: Loo
 
 
 def backward_check(best: CandidateResult, with_it: ModelState, search: Search, data: LoopData,
-                   opts: IdentifyOptions, progress: Progress) -> tuple[bool, ModelState, str]:
+                   opts: IdentifyOptions, progress: Progress) -> tuple[Verdict, ModelState]:
     """The model without the new effect refitted from the final solution: is it as good on
     held-out data? (A multi-start may have found a basin where the effect is not needed.)
-    Returns (the effect stays, the state without it, why)."""
+    Returns (the rule's verdict on keeping the effect, the state without it)."""
     eff_key = f"effect.{best.name}"
     without = search.current.space
     train = data.objective(without)
@@ -536,8 +544,7 @@ def backward_check(best: CandidateResult, with_it: ModelState, search: Search, d
                max_iter=opts.max_iter, progress=progress,
                label=f"  control: refit without {best.name}")
     back_state = _state(without, back, data, train)
-    ok, why = compare(with_it, back_state, 1, opts.candidate)
-    return ok, back_state, why
+    return compare(with_it, back_state, 1, opts.candidate), back_state
 
 
 def continue_fit(search: Search, data: LoopData, opts: IdentifyOptions, progress: Progress) -> None:
@@ -561,15 +568,21 @@ def run_round(search: Search, pool: Sequence[str], base: BaseStage, data: LoopDa
     search.candidates += tested
     good = [c for c in tested if c.accepted]
     if not good:
+        partial = best_partial(tested)
+        if partial is not None:
+            return (f"no candidate explains most of the held-out misfit (the best, "
+                    f"{partial.name}, {partial.reason})")
         return "no candidate improves the held-out error significantly"
     best = max(good, key=lambda c: c.val_gain)
     if not control_fit(best, search, data, opts, progress):
         return _retry(search)
     with_it = refit_with(best, search, base, data, opts, progress)
-    ok, back_state, why = backward_check(best, with_it, search, data, opts, progress)
-    if not ok:
-        best.accepted = False
-        best.reason = f"dropped after the refit: without it the model does as well ({why})"
+    v, back_state = backward_check(best, with_it, search, data, opts, progress)
+    if not v.ok:
+        best.accepted, best.partial = False, v.partial
+        best.reason = (f"dropped after the refit, against the model without it refitted from "
+                       f"the final solution: {v.reason}" if v.partial else
+                       f"dropped after the refit: without it the model does as well ({v.reason})")
         if back_state.fit.sse < search.current.fit.sse:
             if not search.added:
                 search.before = back_state
@@ -581,6 +594,13 @@ def run_round(search: Search, pool: Sequence[str], base: BaseStage, data: LoopDa
     search.retries = 0
     continue_fit(search, data, opts, progress)
     return ""
+
+
+def best_partial(candidates: Sequence[CandidateResult]) -> CandidateResult | None:
+    """The partial candidate (:attr:`.candidates.CandidateResult.partial`) that removes the
+    largest share of the misfit, or None."""
+    partial = [c for c in candidates if c.partial]
+    return max(partial, key=lambda c: c.misfit_share) if partial else None
 
 
 def _retry(search: Search) -> str:
@@ -667,14 +687,21 @@ def lift_only_parameters(after: ModelState, use_lift: bool) -> dict[str, str]:
     return named
 
 
-def unexplained_reason(d: Diagnosis, added: Sequence[str]) -> str:
-    """'' when the held-out residual is white, else why the model leaves it unexplained."""
-    if not d.structured:
+def unexplained_reason(d: Diagnosis, added: Sequence[str],
+                       partial: CandidateResult | None = None) -> str:
+    """'' when the held-out residual is white and no candidate explained part of it, else why
+    the model leaves it unexplained (with the best ``partial`` candidate: a candidate that
+    passes the held-out tests shows the residual is not noise, even when it looks white)."""
+    if not d.structured and partial is None:
         return ""
-    return (f"held-out residual {d.current_ratio:.2g}x (current)"
-            + (f", {d.lift_ratio:.2g}x (lift)" if d.lift_ratio is not None else "")
-            + " its noise level and not white; no candidate of the library explains it"
-            + (f" beyond {', '.join(added)}" if added else ""))
+    level = (f"held-out residual {d.current_ratio:.2g}x (current)"
+             + (f", {d.lift_ratio:.2g}x (lift)" if d.lift_ratio is not None else "")
+             + " its noise level")
+    beyond = f" beyond {', '.join(added)}" if added else ""
+    if partial is not None:
+        return (f"{level}; no candidate of the library explains it{beyond}: the best partial "
+                f"one, {partial.name}, {partial.reason}")
+    return f"{level} and not white; no candidate of the library explains it{beyond}"
 
 
 def with_considered(state: ModelState, data: LoopData) -> None:
@@ -714,7 +741,8 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
         for name in combo:
             poorly.setdefault(name, "part of a combination the data cannot fix "
                                     "(Jacobian singular value)")
-    reason = unexplained_reason(after.diagnosis, search.added)
+    partial = best_partial([c for c in search.candidates if c.round == search.round_no])
+    reason = unexplained_reason(after.diagnosis, search.added, partial)
     where = None
     if before.diagnosis.dominant_phase:
         where = compare_in_phase(data.val_setups, before.val_residual.predictions,
@@ -727,7 +755,8 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
         candidates=search.candidates, not_identified=not_identified, poorly_identified=poorly,
         unexplained=bool(reason), unexplained_reason=reason, notes=notes,
         wall_s=time.perf_counter() - t_start, stop_reason=search.stop_reason,
-        where_it_showed=where, base_fit=base.starts)
+        where_it_showed=where, base_fit=base.starts,
+        partial_candidate=partial.name if partial is not None else None)
 
 
 # --------------------------------------------------------------------------- the loop
