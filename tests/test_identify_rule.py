@@ -1,6 +1,6 @@
 """The rule for adding an effect (issue 10, ``candidates.verdict``): significant on held-out
-data is not enough; the effect must remove a substantial share of the held-out misfit above
-the noise, or the misfit is something else and the result stays unexplained.
+data is not enough; at its best fit the effect must remove a substantial share of the held-out
+misfit above the noise, or the misfit is something else and the result stays unexplained.
 
 Constructed residuals (in noise units: white noise alone has an SSE of one per sample).
 """
@@ -55,16 +55,20 @@ def test_verdict_rejects_a_significant_gain_that_explains_little():
     """Effect-free #1 of the foreign benchmark: impact_law passed gain, noise test and BIC but
     removed ~25 % of the misfit; real effects removed 60-100 %."""
     opts = CandidateOptions()
-    partial = verdict(0.10, 1e-9, -80.0, MisfitShare(0.25, 0.27, 0.22), opts)
+    quarter = MisfitShare(0.25, 0.27, 0.22)
+    partial = verdict(0.10, 1e-9, -80.0, quarter, opts, at_best_fit=True)
     assert not partial.ok and partial.partial
     assert "removes only 25 % of the held-out misfit above the noise" in partial.reason
     assert "current 27 %, lift 22 %" in partial.reason and "something else" in partial.reason
-    real = verdict(0.10, 1e-9, -80.0, MisfitShare(0.8, 0.6, 0.9), opts)
+    real = verdict(0.10, 1e-9, -80.0, MisfitShare(0.8, 0.6, 0.9), opts, at_best_fit=True)
     assert real.ok and not real.partial and "removes 80 %" in real.reason
+    # a screening fit's share is reported, not judged (it can be far below the best fit's)
+    screened = verdict(0.10, 1e-9, -80.0, quarter, opts, at_best_fit=False)
+    assert screened.ok and "removes 25 %" in screened.reason
     # the earlier tests still come first, and a failure there is not "partial"
-    weak = verdict(0.01, 1e-9, -80.0, MisfitShare(0.25, 0.27, 0.22), opts)
+    weak = verdict(0.01, 1e-9, -80.0, quarter, opts, at_best_fit=True)
     assert not weak.ok and not weak.partial and "below the 5 % needed" in weak.reason
-    assert 0.25 < MIN_MISFIT_SHARE < 0.6
+    assert 0.25 < MIN_MISFIT_SHARE < 0.32
 
 
 def _candidate(before: Residual, after: Residual, **kw) -> CandidateResult:
@@ -80,8 +84,9 @@ def _candidate(before: Residual, after: Residual, **kw) -> CandidateResult:
 
 @pytest.mark.parametrize("kept, added", [(0.866, False), (0.3, True)])
 def test_accept_rejudge_and_compare_apply_the_same_rule(kept, added):
-    """A quarter of the misfit removed (amplitude x0.866): significant, but not added by any
-    of the three; most of it removed (x0.3): added by all three."""
+    """A quarter of the misfit removed (amplitude x0.866): significant, passes the screening
+    (accept, rejudge) but is not added at its best fit (compare); most of it removed (x0.3):
+    passes all three."""
     before, after = _model_error(kept)
     c = _candidate(before, after)
     current = SimpleNamespace(sse=before.sse, n_obs=2 * N, n_eff=N)
@@ -89,21 +94,25 @@ def test_accept_rejudge_and_compare_apply_the_same_rule(kept, added):
                                  val_residual=after)
     without_state = SimpleNamespace(fit=current, val_residual=before)
     opts = CandidateOptions()
-    verdicts = [accept(c, opts), rejudge(c, current, before, opts),
-                compare(with_state, without_state, 1, opts)]
-    for v in verdicts:
-        assert v.ok is added and v.partial is not added, v.reason
-    # without the share rule all three would add the quarter-explaining candidate
-    off = CandidateOptions(min_misfit_share=0.0)
-    assert accept(c, off).ok and rejudge(c, current, before, off).ok
-    assert compare(with_state, without_state, 1, off).ok
+    screens = [accept(c, opts), rejudge(c, current, before, opts)]
+    assert all(v.ok and not v.partial for v in screens), [v.reason for v in screens]
+    share = misfit_share(before, after).total
+    assert all(f"removes {100 * share:.0f} %" in v.reason for v in screens)
+    final = compare(with_state, without_state, 1, opts)
+    assert final.ok is added and final.partial is not added, final.reason
+    # without the share rule the quarter-explaining candidate would be added
+    assert compare(with_state, without_state, 1, CandidateOptions(min_misfit_share=0.0)).ok
 
 
 def test_a_partial_candidate_keeps_the_result_unexplained():
     before, after = _model_error(0.866)
     small = _candidate(before, after, name="flux_leakage", misfit_share=0.1, partial=True)
-    big = _candidate(before, after, partial=True, reason=accept(_candidate(before, after),
-                                                                 CandidateOptions()).reason)
+    with_state = SimpleNamespace(fit=SimpleNamespace(sse=0.9 * before.sse, n_obs=2 * N, n_eff=N),
+                                 val_residual=after)
+    without_state = SimpleNamespace(fit=SimpleNamespace(sse=before.sse, n_obs=2 * N, n_eff=N),
+                                    val_residual=before)
+    big = _candidate(before, after, partial=True,
+                     reason=compare(with_state, without_state, 1, CandidateOptions()).reason)
     other = _candidate(before, after, name="hysteresis", misfit_share=0.9, partial=False)
     best = best_partial([small, big, other])
     assert best is big and best_partial([other]) is None

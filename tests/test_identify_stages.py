@@ -231,12 +231,17 @@ def _diag(current: float, lift: float | None, structured: bool = False):
 
 def test_stop_reasons_before_a_round():
     opts = IdentifyOptions(max_effects=2)
-    search = SimpleNamespace(round_no=1, added=[], current=SimpleNamespace(diagnosis=_diag(3.0, 2.0)))
+    search = SimpleNamespace(round_no=1, added=[], partial=[],
+                             current=SimpleNamespace(diagnosis=_diag(3.0, 2.0)))
     assert stop_reason_before_round(search, ["eddy_current"], opts) == ""
     search.current.diagnosis = _diag(1.0, 1.05)
     assert "nothing left to explain" in stop_reason_before_round(search, ["eddy_current"], opts)
     search.added = ["eddy_current"]
     assert stop_reason_before_round(search, ["eddy_current"], opts) == "every candidate is in the model"
+    # a candidate judged partial at its best fit is not tried again
+    search.added, search.partial = [], ["eddy_current"]
+    assert "only part of the misfit" in stop_reason_before_round(search, ["eddy_current"], opts)
+    search.added = ["eddy_current"]
     search.round_no = 3
     assert "limit of 2" in stop_reason_before_round(search, ["eddy_current", "hysteresis"], opts)
 

@@ -19,10 +19,11 @@ parameter. Testing it:
 
 :func:`verdict` is the rule (used by :func:`accept`, :func:`rejudge` and
 :func:`compare`): gain >= ``min_gain``, noise-test p-value < ``alpha``, BIC
-lower, and the candidate removes at least ``min_misfit_share`` of the held-out
-misfit above the noise (:func:`misfit_share`). An effect that fails any of
-them is not added; one that fails only the last is a *partial* candidate: it
-explains part of the misfit, the rest is something else.
+lower, and, judged at the effect's best fit (:func:`compare` after the
+multi-start refit), the effect removes at least ``min_misfit_share`` of the
+held-out misfit above the noise (:func:`misfit_share`). An effect that fails
+any of them is not added; one that fails only the last is a *partial*
+candidate: it explains part of the misfit, the rest is something else.
 """
 
 from __future__ import annotations
@@ -41,9 +42,16 @@ from .metrics import diebold_mariano, effective_n_pooled
 
 SCAN = (0.1, 0.3, 0.6, 1.0, 2.0)   #: start strengths, multiples of the typical range's top
 
-#: An effect is added only when it removes at least this share of the held-out misfit above
-#: the noise (:func:`misfit_share`, pooled over current and lift). MEASURED_PLACEHOLDER
-MIN_MISFIT_SHARE = 0.5
+#: An effect is added only when, at its best fit (:func:`compare` after the multi-start
+#: refit), it removes at least this share of the held-out misfit above the noise
+#: (:func:`misfit_share`, pooled over current and lift). Measured on the foreign benchmark
+#: (scripts/bench_identify.py's cases, /work/notes/i16add.md): the 14 library effects named
+#: first removed 32-106 % at their best fit (lift_dependent_gas_force #0, base fit SSE/n 73,
+#: 32 %; the next lowest hysteresis #2, 68 %); effect-free #1's impact_law (the paper's model's
+#: own error on that injector) 25 %, and stop_adhesion #1's second-round
+#: lift_dependent_gas_force 11 %. The share of a screening fit is not judged: there the real
+#: effect of lift_dependent_gas_force #2 removed 19 % (100 % after the refit).
+MIN_MISFIT_SHARE = 0.3
 
 
 @dataclass
@@ -241,9 +249,14 @@ class Verdict(NamedTuple):
 
 
 def verdict(gain: float, p: float, delta_bic: float, share: MisfitShare,
-            opts: CandidateOptions) -> Verdict:
+            opts: CandidateOptions, at_best_fit: bool) -> Verdict:
     """The rule for adding an effect (module docstring); one implementation for
-    :func:`accept`, :func:`rejudge` and :func:`compare`."""
+    :func:`accept`, :func:`rejudge` and :func:`compare`.
+
+    ``at_best_fit``: the effect's share is judged only on its best fit (all parameters
+    refitted from several starts); a screening fit's share is reported, not judged: it can
+    be far below what the effect explains (:data:`MIN_MISFIT_SHARE`).
+    """
     if not math.isfinite(gain) or gain < opts.min_gain:
         return Verdict(False, f"held-out SSE {'+' if gain < 0 else '-'}{abs(100 * gain):.1f} %: "
                               f"below the {100 * opts.min_gain:.0f} % needed")
@@ -252,7 +265,7 @@ def verdict(gain: float, p: float, delta_bic: float, share: MisfitShare,
     if not delta_bic < 0:
         return Verdict(False, f"BIC does not fall (dBIC = {delta_bic:+.1f})")
     removes = _share_words(share)
-    if not share.total >= opts.min_misfit_share:
+    if at_best_fit and not share.total >= opts.min_misfit_share:
         if not math.isfinite(share.total):
             return Verdict(False, "the held-out residual is not above the noise: nothing to explain")
         return Verdict(False, f"removes only {removes}; {100 * opts.min_misfit_share:.0f} % "
@@ -270,9 +283,9 @@ def _share_words(share: MisfitShare) -> str:
 
 
 def accept(c: CandidateResult, opts: CandidateOptions) -> Verdict:
-    """:func:`verdict` for a tested candidate (and a fitted strength above 0)."""
+    """:func:`verdict` for a tested candidate (a screening fit) with a fitted strength above 0."""
     share = MisfitShare(c.misfit_share, c.misfit_share_current, c.misfit_share_lift)
-    v = verdict(c.val_gain, c.noise_p, c.delta_bic, share, opts)
+    v = verdict(c.val_gain, c.noise_p, c.delta_bic, share, opts, at_best_fit=False)
     if (v.ok or v.partial) and c.strength <= 0:
         return Verdict(False, "fitted strength is 0")
     return v
@@ -280,23 +293,26 @@ def accept(c: CandidateResult, opts: CandidateOptions) -> Verdict:
 
 def rejudge(c: CandidateResult, current: FitResult, current_val: Residual,
             opts: CandidateOptions) -> Verdict:
-    """:func:`verdict` for candidate ``c`` against another (better) current model."""
+    """:func:`verdict` for candidate ``c`` (a screening fit) against another (better)
+    current model."""
     gain = 1.0 - c.val_sse / current_val.sse if current_val.sse > 0 else 0.0
     _, p = noise_test(current_val, c.val_residual)
     n, n_eff = c.fit.n_obs, c.fit.n_eff
     _, bic_c = information_criteria(c.train_sse, n, n_eff, 1)
     _, bic_0 = information_criteria(current.sse, n, n_eff, 0)
-    return verdict(gain, p, bic_c - bic_0, misfit_share(current_val, c.val_residual), opts)
+    return verdict(gain, p, bic_c - bic_0, misfit_share(current_val, c.val_residual), opts,
+                   at_best_fit=False)
 
 
 def compare(with_state, without_state, extra_params: int,
             opts: CandidateOptions) -> Verdict:
-    """:func:`verdict` for two fitted models (``.fit`` and ``.val_residual``): does the one
-    with ``extra_params`` more parameters pay on held-out data?"""
+    """:func:`verdict` for two fitted models (``.fit`` and ``.val_residual``), the one with
+    ``extra_params`` more parameters at its best fit: does it pay on held-out data and explain
+    a substantial share of the other's misfit?"""
     f1, f0 = with_state.fit, without_state.fit
     r1, r0 = with_state.val_residual, without_state.val_residual
     gain = 1.0 - r1.sse / r0.sse if r0.sse > 0 else 0.0
     _, p = noise_test(r0, r1)
     _, bic_1 = information_criteria(f1.sse, f1.n_obs, f1.n_eff, extra_params)
     _, bic_0 = information_criteria(f0.sse, f1.n_obs, f1.n_eff, 0)
-    return verdict(gain, p, bic_1 - bic_0, misfit_share(r0, r1), opts)
+    return verdict(gain, p, bic_1 - bic_0, misfit_share(r0, r1), opts, at_best_fit=True)

@@ -416,6 +416,8 @@ class Search:
     current: ModelState
     candidates: list[CandidateResult] = field(default_factory=list)
     added: list[str] = field(default_factory=list)
+    #: candidates judged partial at their best fit (not tried again)
+    partial: list[str] = field(default_factory=list)
     stop_reason: str = ""
     round_no: int = 1
     retries: int = 0
@@ -425,8 +427,9 @@ def stop_reason_before_round(search: Search, pool: Sequence[str], opts: Identify
     """Why no further round is run ('' to go on)."""
     if search.round_no > opts.max_effects:
         return f"reached the limit of {opts.max_effects} added effects"
-    if not [c for c in pool if c not in search.added]:
-        return "every candidate is in the model"
+    if not [c for c in pool if c not in search.added + search.partial]:
+        return ("every candidate is in the model" if not search.partial else
+                "every candidate is in the model or explains only part of the misfit")
     if _at_noise(search.current.diagnosis):
         return ("held-out residual is at the noise level: nothing left to explain"
                 if not search.added else "held-out residual is at the noise level")
@@ -491,10 +494,8 @@ def control_fit(best: CandidateResult, search: Search, data: LoopData, opts: Ide
     search.current = state
     v = rejudge(best, ctrl, state.val_residual, opts.candidate)
     if not v.ok:
-        best.accepted, best.partial = False, v.partial
-        best.reason = (f"against the model without it, refitted from its solution: {v.reason}"
-                       if v.partial else
-                       f"the model without it, refitted from its solution, does as well "
+        best.accepted = False
+        best.reason = (f"the model without it, refitted from its solution, does as well "
                        f"({v.reason}): a better fit, not the effect")
     return v.ok
 
@@ -562,13 +563,13 @@ def continue_fit(search: Search, data: LoopData, opts: IdentifyOptions, progress
 def run_round(search: Search, pool: Sequence[str], base: BaseStage, data: LoopData,
               opts: IdentifyOptions, progress: Progress) -> str:
     """One round: test, control, refit, backward check. Returns a stop reason or ''."""
-    remaining = [c for c in pool if c not in search.added]
+    remaining = [c for c in pool if c not in search.added + search.partial]
     tested = test_candidates(remaining, search.round_no, search.current, data, opts, progress,
                              prior_start=base.prior_values)
     search.candidates += tested
     good = [c for c in tested if c.accepted]
     if not good:
-        partial = best_partial(tested)
+        partial = best_partial([c for c in search.candidates if c.round == search.round_no])
         if partial is not None:
             return (f"no candidate explains most of the held-out misfit (the best, "
                     f"{partial.name}, {partial.reason})")
@@ -580,9 +581,11 @@ def run_round(search: Search, pool: Sequence[str], base: BaseStage, data: LoopDa
     v, back_state = backward_check(best, with_it, search, data, opts, progress)
     if not v.ok:
         best.accepted, best.partial = False, v.partial
-        best.reason = (f"dropped after the refit, against the model without it refitted from "
-                       f"the final solution: {v.reason}" if v.partial else
+        best.reason = (f"not added: at its best fit (every parameter refitted from several "
+                       f"starts) it {v.reason}" if v.partial else
                        f"dropped after the refit: without it the model does as well ({v.reason})")
+        if v.partial:
+            search.partial.append(best.name)      # no retry: its best fit was the judge
         if back_state.fit.sse < search.current.fit.sse:
             if not search.added:
                 search.before = back_state

@@ -158,7 +158,9 @@ def markdown(result: IdentifyResult, d: dict, images: dict[str, str]) -> str:
     lines.append("")
     lines.append("Each candidate: its strength and every baseline parameter refitted on the "
                  "training events; judged on the held-out events. Added only with held-out "
-                 "SSE lower by the required margin, significant against the noise, and BIC lower.")
+                 "SSE lower by the required margin, significant against the noise, BIC lower, and "
+                 "most of the held-out misfit above the noise removed (a candidate that passes "
+                 "all but the last explains only part of the misfit).")
     lines.append("")
     rows = []
     for c in d["candidates"]:
@@ -166,9 +168,10 @@ def markdown(result: IdentifyResult, d: dict, images: dict[str, str]) -> str:
                      f"{100 * (c['score'] or 0):.1f} %", f"{-100 * c['val_gain']:+.1f} %"
                      if c["val_gain"] is not None else "n/a", _fmt(c["noise_p"], 2),
                      _fmt(c["dm_p"], 2), _fmt(c["delta_bic"], 4),
-                     "yes" if c["accepted"] else "no", c["reason"]])
+                     f"{100 * c['misfit_share']:.0f} %" if c.get("misfit_share") is not None
+                     else "n/a", "yes" if c["accepted"] else "no", c["reason"]])
     lines.append(_table(["round", "candidate", "strength", "score", "held-out SSE",
-                         "noise p", "DM p", "ΔBIC", "passes", "reason"], rows)
+                         "noise p", "DM p", "ΔBIC", "misfit removed", "passes", "reason"], rows)
                  if rows else "None tested.")
     lines.append("")
     lines.append("## Residual diagnosis")
