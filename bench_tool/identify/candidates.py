@@ -264,22 +264,22 @@ def verdict(gain: float, p: float, delta_bic: float, share: MisfitShare,
         return Verdict(False, f"held-out gain not significant against the noise (p = {p:.2g})")
     if not delta_bic < 0:
         return Verdict(False, f"BIC does not fall (dBIC = {delta_bic:+.1f})")
-    removes = _share_words(share)
+    total = f"{_pct(share.total)} of the held-out misfit above the noise"
+    channels = f"current {_pct(share.current)}" + (
+        f", lift {_pct(share.lift)}" if share.lift is not None else "")
     if at_best_fit and not share.total >= opts.min_misfit_share:
         if not math.isfinite(share.total):
             return Verdict(False, "the held-out residual is not above the noise: nothing to explain")
-        return Verdict(False, f"removes only {removes}; {100 * opts.min_misfit_share:.0f} % "
-                              "needed: the misfit is something else", partial=True)
-    return Verdict(True, f"held-out SSE -{100 * gain:.1f} %, removes {removes}, noise test "
-                         f"p = {p:.2g}, dBIC = {delta_bic:+.1f}")
+        return Verdict(False, f"removes only {total} at its best fit (every parameter refitted "
+                              f"from several starts; {channels}; "
+                              f"{100 * opts.min_misfit_share:.0f} % needed): the misfit is "
+                              "something else", partial=True)
+    return Verdict(True, f"held-out SSE -{100 * gain:.1f} %, removes {total} ({channels}), "
+                         f"noise test p = {p:.2g}, dBIC = {delta_bic:+.1f}")
 
 
-def _share_words(share: MisfitShare) -> str:
-    def pct(v: float) -> str:
-        return f"{100 * v:.0f} %" if math.isfinite(v) else "-"
-    lift = f", lift {pct(share.lift)}" if share.lift is not None else ""
-    return (f"{pct(share.total)} of the held-out misfit above the noise "
-            f"(current {pct(share.current)}{lift})")
+def _pct(v: float) -> str:
+    return f"{100 * v:.0f} %" if math.isfinite(v) else "-"
 
 
 def accept(c: CandidateResult, opts: CandidateOptions) -> Verdict:

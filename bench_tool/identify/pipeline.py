@@ -571,8 +571,7 @@ def run_round(search: Search, pool: Sequence[str], base: BaseStage, data: LoopDa
     if not good:
         partial = best_partial([c for c in search.candidates if c.round == search.round_no])
         if partial is not None:
-            return (f"no candidate explains most of the held-out misfit (the best, "
-                    f"{partial.name}, {partial.reason})")
+            return f"no candidate explains enough of the held-out misfit: {partial.name} {partial.reason}"
         return "no candidate improves the held-out error significantly"
     best = max(good, key=lambda c: c.val_gain)
     if not control_fit(best, search, data, opts, progress):
@@ -581,8 +580,7 @@ def run_round(search: Search, pool: Sequence[str], base: BaseStage, data: LoopDa
     v, back_state = backward_check(best, with_it, search, data, opts, progress)
     if not v.ok:
         best.accepted, best.partial = False, v.partial
-        best.reason = (f"not added: at its best fit (every parameter refitted from several "
-                       f"starts) it {v.reason}" if v.partial else
+        best.reason = (v.reason if v.partial else
                        f"dropped after the refit: without it the model does as well ({v.reason})")
         if v.partial:
             search.partial.append(best.name)      # no retry: its best fit was the judge
