@@ -121,19 +121,25 @@ def test_hypercube_starts_stay_in_the_box_and_repeat():
         assert all(len(set(col)) == 5 for col in strata.T)
 
 
-def test_current_only_names_the_stroke_it_cannot_fix(tmp_path, injector0):
-    """Injector #0's current-only copy (the benchmark's "current only #0"): without lift
-    the stroke has no measurement of its own, and its standard errors (0.3 % from the data,
-    6 % with the held parameters) said it was fixed while the fit put it twice the truth.
-    The report must name it as not identified from current-only data; the resistance,
-    which the settled u/i measures, must not be named."""
+@pytest.fixture(scope="module")
+def current_only0(tmp_path_factory, injector0):
+    """Injector #0's current-only copy (the benchmark's "current only #0") through the loop,
+    candidates off (the paper's model alone): (its JSON, the truth injector)."""
     inj, specs = injector0
     specs = [truth_injector.on_grid(s, 100e3) for s in specs]
-    path = tmp_path / "current_only.csv"
+    path = tmp_path_factory.mktemp("current_only") / "current_only.csv"
     truth_injector.write_case(path, inj, specs, 0,
                               traces=truth_injector.simulate_events(inj, specs), with_lift=False)
     r = identify([path], options=dataclasses.replace(OPTIONS, max_effects=0))
-    d = r.to_dict()
+    return r.to_dict(), inj
+
+
+def test_current_only_names_the_stroke_it_cannot_fix(current_only0):
+    """Without lift the stroke has no measurement of its own, and its standard errors (0.3 %
+    from the data, 6 % with the held parameters) said it was fixed while the fit put it twice
+    the truth. The report must name it as not identified from current-only data; the
+    resistance, which the settled u/i measures, must not be named."""
+    d, inj = current_only0
     assert d["after"]["lift_rms_m"] is None
     assert "mechanics.stroke_m" in d["not_identified"], (d["not_identified"],
                                                          d["poorly_identified"])
@@ -141,3 +147,29 @@ def test_current_only_names_the_stroke_it_cannot_fix(tmp_path, injector0):
     named = set(d["not_identified"]) | set(d["poorly_identified"])
     assert "coil.r20_ohm" not in named
     assert d["parameters"]["coil.r20_ohm"]["value"] == pytest.approx(inj.coil.r20_ohm, rel=0.02)
+
+
+def test_current_only_names_every_parameter_far_off_the_truth(current_only0):
+    """The same fit: its held-out current is several times the noise (the paper's model is
+    not the truth's), and the parameters the current sees only through that model are off
+    (turns -42 %, spring +76 %, mass -21 %) with data-alone standard errors as small as
+    0.08 % (the turns). Every shared parameter more than 20 % off the truth must be named,
+    the mechanics as seen only through the motion, and the reasons must say the model is not
+    exact; the resistance stays unnamed (above)."""
+    d, inj = current_only0
+    assert d["after"]["current_rms_A"] > 1.1 * d["noise"]["current_A"]
+    named = {**d["poorly_identified"], **d["not_identified"]}
+    bench = _bench()
+    far = {}
+    for name, (group, attr) in bench.SHARED.items():
+        row = d["parameters"].get(name)
+        if row and row["free"]:
+            err = row["value"] / getattr(getattr(inj, group), attr) - 1
+            if abs(err) > 0.2:
+                far[name] = err
+    assert "coil.n_turns" in far, far
+    missed = {n: e for n, e in far.items() if n not in named}
+    assert not missed, (missed, named)
+    assert "not exact" in named["coil.n_turns"] and "held parameters" in named["coil.n_turns"]
+    for name in ("mechanics.mass_kg", "mechanics.f_preload_N"):
+        assert name in d["not_identified"] and "through the motion" in d["not_identified"][name]

@@ -21,8 +21,9 @@ from bench_tool.identify.fit import weak_directions
 from bench_tool.identify.initial import (flux_linkage, fit_static_magnetics, initialise,
                                          psi_points, static_current)
 from bench_tool.identify.model import KNEE, make_space
-from bench_tool.identify.pipeline import (IdentifyOptions, initialise_space, poorly_identified,
-                                          prepare, stop_reason_before_round, unexplained_reason)
+from bench_tool.identify.pipeline import (IdentifyOptions, initialise_space,
+                                          motion_only_parameters, poorly_identified, prepare,
+                                          stop_reason_before_round, unexplained_reason)
 from bench_tool.identify.synth import SynthConfig, simulate_measurement
 from ecu_emulator.plant import (DrivePattern, OperatingPoint, default_injector, make_effect,
                                 simulate_batch, simulate_batch_driven)
@@ -256,6 +257,33 @@ def test_unexplained_reason_and_poorly_identified():
     # after consider(): the data's own standard errors judge, not the held parameters' share
     fit.se_data = {"mechanics.mass_kg": 0.01, "coil.r20_ohm": 0.001, "mechanics.k_res_upper": 20.0}
     assert set(poorly_identified(state, use_lift=True, skip={})) == {"mechanics.k_res_upper"}
+
+
+def test_current_only_with_model_error_judges_with_the_held_share():
+    """Current only: while the held-out current is at the noise, the data's own standard
+    errors judge (our own plant: mass and preload fixed to 0.2 % though 420 % with the held
+    parameters' share); once it is above :data:`NOISE_RATIO` x the noise (the model is not
+    exact), the whole interval judges and the mechanics are named as seen only through it."""
+    space = make_space()
+    names = ("coil.n_turns", "coil.r20_ohm", "mechanics.mass_kg", "mechanics.f_preload_N")
+    fit = SimpleNamespace(names=names, values=dict(space.values),
+                          se_rel={"coil.n_turns": 0.4, "coil.r20_ohm": 0.01,
+                                  "mechanics.mass_kg": 4.2, "mechanics.f_preload_N": 0.05},
+                          se_data={"coil.n_turns": 0.001, "coil.r20_ohm": 0.001,
+                                   "mechanics.mass_kg": 0.002, "mechanics.f_preload_N": 0.002})
+    state = SimpleNamespace(space=space, fit=fit, diagnosis=_diag(0.94, None))
+    assert poorly_identified(state, use_lift=False, skip={}) == {}
+    assert motion_only_parameters(state, use_lift=False) == {}
+    state.diagnosis = _diag(1.8, None, True)
+    poor = poorly_identified(state, use_lift=False, skip={})
+    assert set(poor) == {"coil.n_turns", "mechanics.mass_kg"}
+    assert "held parameters' share" in poor["coil.n_turns"] and "1.8x" in poor["coil.n_turns"]
+    motion = motion_only_parameters(state, use_lift=False)
+    assert set(motion) == {"mechanics.mass_kg", "mechanics.f_preload_N"}
+    assert "0.2 %" in motion["mechanics.f_preload_N"]
+    # with lift the rule is the data's own errors, whatever the held-out current
+    assert poorly_identified(state, use_lift=True, skip={}) == {}
+    assert motion_only_parameters(state, use_lift=True) == {}
 
 
 def test_initialise_uses_only_training_samples(foreign_file):

@@ -616,27 +616,62 @@ def search_effects(base: BaseStage, data: LoopData, opts: IdentifyOptions,
 #: Mechanical parameters that current-only data fix poorly.
 CURRENT_ONLY_WEAK = ("mechanics.k_res_upper", "mechanics.k_res_lower", "mechanics.stroke_m",
                      "mechanics.mass_kg", "mechanics.k_damping_Ns_per_m")
+#: Without lift, a standard error (natural units) above this names a parameter.
+CURRENT_ONLY_SE = 0.1
+
+
+def model_error_shows(after: ModelState, use_lift: bool) -> bool:
+    """Current only, and the held-out current is above :data:`NOISE_RATIO` x its noise (the
+    loop's own "something left to explain"): the model, held values included, is not exact.
+
+    Without lift the data-alone standard errors then stop meaning what they say (measured on
+    the current-only copies of foreign injectors #0-#9, the whole loop, i16cur): the
+    mechanics reach the current only through the motion's imprint on it, i.e. through the
+    magnetic model, and absorb that model's error (#0: mass -77 %, preload -53 %, gas factor
+    -52 % with data-alone standard errors of 0.5-2 %); the coil turns trade off against the
+    magnetic geometry the model holds (21-372 % off on eight of the nine with the error
+    showing, data-alone standard error 0.03-7.5 %, with the held parameters' share 14-42 %).
+    Where the held-out current was at the noise (foreign #7, 0.98x; our own plant, 0.94x)
+    the mechanics were right (within 1.1 %) and the data-alone errors hold.
+    (Tried and dropped: refits of two halves of the events from the fit's solution, and the
+    spread of the base fit's polished starts near the best SSE; they named 20-21 of the 42
+    parameters more than 20 % off, against 41 for this rule.)"""
+    return not use_lift and not _at_noise(after.diagnosis)
 
 
 def poorly_identified(after: ModelState, use_lift: bool, skip: Mapping[str, str]) -> dict[str, str]:
     """Fitted parameters whose 95 % interval from the data alone is wide (log: beyond x/÷1.5;
     linear: includes 0); the held parameters' share (:func:`.fit.consider`) does not count:
-    it says how far the value depends on them, not what these data fix."""
+    it says how far the value depends on them, not what these data fix. Except without lift
+    when the model's error shows (:func:`model_error_shows`): the held values are then
+    known to be off, the data fix a parameter only as far as they fix them, and the whole
+    interval (held parameters' share included) judges every fitted parameter."""
     poorly: dict[str, str] = {}
-    se_of = after.fit.se_data or after.fit.se_rel       # se_data: after consider()
+    with_held = model_error_shows(after, use_lift)
+    se_of = after.fit.se_rel if with_held else (after.fit.se_data or after.fit.se_rel)
     for name, se in se_of.items():
         spec = after.space.specs[name]
         if spec.log and se > math.log(1.5) / 1.96:
             poorly[name] = f"95 % interval wider than x/÷1.5 (se {100 * se:.0f} %)"
         elif not spec.log and 1.96 * se * spec.scale > abs(after.fit.values[name]):
             poorly[name] = "95 % interval includes 0"
+        if name in poorly and with_held:
+            poorly[name] += _held_share(after, name)
     if not use_lift:
-        for name in CURRENT_ONLY_WEAK:
+        for name in (after.fit.names if with_held else CURRENT_ONLY_WEAK):
             if name in after.fit.names and name not in poorly and name not in skip:
                 se = se_of.get(name, 0.0)
-                if se > 0.1:
-                    poorly[name] = f"current only: standard error {100 * se:.0f} %"
+                if se > CURRENT_ONLY_SE:
+                    poorly[name] = (f"current only: standard error {100 * se:.0f} %"
+                                    + (_held_share(after, name) if with_held else ""))
     return poorly
+
+
+def _held_share(after: ModelState, name: str) -> str:
+    data = after.fit.se_data.get(name)
+    return (f" with the held parameters' share (held-out current {after.diagnosis.current_ratio:.2g}x"
+            f" its noise: the model is not exact); {100 * data:.2g} % from the data alone"
+            if data is not None else "")
 
 
 #: Parameters whose only measurement is the lift record (the stroke: the lift plateau,
@@ -664,6 +699,26 @@ def lift_only_parameters(after: ModelState, use_lift: bool) -> dict[str, str]:
                            f" through the model alone (its standard error"
                            f"{f' {100 * se:.1f} %' if se is not None else ''} assumes the model "
                            "is right)")
+    return named
+
+
+def motion_only_parameters(after: ModelState, use_lift: bool) -> dict[str, str]:
+    """Without lift and with the model's error showing (:func:`model_error_shows`): the
+    fitted mechanical parameters, name -> why. The current sees them only through the
+    motion (the back-EMF and the inductance's change with the gap), computed by the
+    magnetic model the held-out residual says is not right; they take up its error."""
+    if not model_error_shows(after, use_lift):
+        return {}
+    named = {}
+    for name in after.fit.names:
+        if after.space.specs[name].group == "mechanical":
+            se = after.fit.se_data.get(name, after.fit.se_rel.get(name))
+            named[name] = (f"current only, held-out current {after.diagnosis.current_ratio:.2g}x "
+                           "its noise (the model is not exact): seen only through the motion's "
+                           "imprint on the current, i.e. through the magnetic model, whose error "
+                           "it takes up" + (f"; its standard error from the data alone "
+                                            f"({100 * se:.2g} %) assumes the model is right"
+                                            if se is not None else ""))
     return named
 
 
@@ -704,7 +759,9 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
     for name, side in base.on_bound.items():
         if name in after.fit.names and name not in after.fit.ci95:
             not_identified[name] = f"on its {side} bound after widening the box (no interval)"
-    for name, why in lift_only_parameters(after, data.use_lift).items():
+    # the stroke: the lift-only reason, the more specific of the two
+    for name, why in (motion_only_parameters(after, data.use_lift)
+                      | lift_only_parameters(after, data.use_lift)).items():
         not_identified.setdefault(name, why)
     poorly = poorly_identified(after, data.use_lift, not_identified)
     for se, combo in weak_directions(after.fit.jac, after.fit.names):
