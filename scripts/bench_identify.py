@@ -344,6 +344,9 @@ def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
     truth = {name: getattr(getattr(inj, group), attr) for name, (group, attr) in SHARED.items()}
     row["stroke_err_pct"] = 100 * (params["mechanics.stroke_m"]["value"] / truth["mechanics.stroke_m"] - 1)
     row["r20_err_pct"] = 100 * (params["coil.r20_ohm"]["value"] / truth["coil.r20_ohm"] - 1)
+    # every fitted shared parameter's error: what the current-only naming is judged against
+    row["err_pct"] = {name: 100 * (params[name]["value"] / v - 1) for name, v in truth.items()
+                      if v and params.get(name, {}).get("free")}
     covered, half = {}, {}
     for name, v in truth.items():
         ci = params.get(name, {}).get("ci95")
@@ -447,6 +450,16 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
     named = [r for r in lib if r["added"][:1] == [r["effect"]]]
     out = [r for r in rows if r["effect"] == "elastic_pole_stop"]
     cur = [r for r in rows if not r["lift"]]
+    # current only: the fitted shared parameters far off the truth (> 20 %) and right (<= 10 %),
+    # (named, of)
+    judged = {"far": [0, 0], "right": [0, 0]}
+    for r in cur:
+        said = set(r["not_identified"]) | set(r["poorly_identified"])
+        for name, err in r.get("err_pct", {}).items():
+            kind = "far" if abs(err) > 20 else "right" if abs(err) <= 10 else None
+            if kind:
+                judged[kind][0] += name in said
+                judged[kind][1] += 1
     s = {
         "effect_free": len(free), "effect_free_at_2x_noise": len(ok),
         "stroke_within_3pct": sum(abs(r["stroke_err_pct"]) <= 3 for r in free),
@@ -465,6 +478,8 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         "current_only": len(cur),
         "current_only_named_unidentified": sum(bool(r["not_identified"] or r["poorly_identified"])
                                                for r in cur),
+        "current_only_far_off_named": judged["far"],
+        "current_only_right_named": judged["right"],
         "max_case_s": max((r["wall_s"] for r in rows), default=0.0),
         "max_case_cpu_s": max((r["cpu_s"] for r in rows), default=0.0),
         "max_base_fit_cpu_s": max((r.get("base_fit", {}).get("cpu_s") or 0.0 for r in rows),
@@ -489,7 +504,9 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
           for e, v in s["library_by_effect"].items()),
         f"outside the library: claimed {s['outside_claimed']}/{s['outside_cases']}",
         f"current only: {s['current_only_named_unidentified']}/{s['current_only']} name "
-        "parameters they cannot identify",
+        f"parameters they cannot identify; fitted shared parameters > 20 % off the truth named "
+        f"{judged['far'][0]}/{judged['far'][1]}, within 10 % named {judged['right'][0]}/"
+        f"{judged['right'][1]}",
         f"base fit: far above the noise (SSE/n > 3) on {s['base_fit_far_from_noise']}/"
         f"{s['effect_free']} effect-free, retried with more starts in {s['base_fit_retried']} "
         f"cases; slowest base fit {s['max_base_fit_cpu_s']:.0f} s CPU (target < 60 s per fit)",

@@ -73,6 +73,28 @@ def test_bench_identify_effect_cases_are_distinct_and_keep_the_first_run(tmp_pat
     assert run.returncode == 2 and "must be >= 0" in run.stderr
 
 
+def test_bench_identify_judges_the_current_only_naming_against_the_truth():
+    """The summary counts, over the current-only rows, the fitted shared parameters far off
+    the truth (> 20 %) and right (<= 10 %) and how many of each the loop named; rows with
+    lift do not count."""
+    bench = load_script("bench_identify")
+    base = {"effect": None, "added": [], "after_current": 1.0, "after_lift": None,
+            "covered": {}, "stroke_err_pct": 0.0, "r20_err_pct": 0.0, "wall_s": 1.0,
+            "cpu_s": 1.0, "interval_method": ""}
+    rows = [base | {"lift": False, "not_identified": ["mechanics.mass_kg"],
+                    "poorly_identified": ["coil.n_turns"],
+                    "err_pct": {"mechanics.mass_kg": -77.0, "coil.n_turns": 5.0,
+                                "mechanics.f_preload_N": -53.0, "coil.r20_ohm": 0.1,
+                                "mechanics.k_gas_N_per_bar": 15.0}},
+            base | {"lift": True, "not_identified": [], "poorly_identified": [],
+                    "err_pct": {"mechanics.mass_kg": -50.0}}]
+    s = bench._foreign_summary(rows, 1.0)
+    assert s["current_only_far_off_named"] == [1, 2]
+    assert s["current_only_right_named"] == [1, 2]
+    assert any("> 20 % off the truth named 1/2, within 10 % named 1/2" in line
+               for line in s["lines"])
+
+
 def test_bench_observer_scatter_writes_its_summary(tmp_path):
     """``bench_observer.py --scatter 1`` (two cycles): the default-plant
     keys stay, and the scatter summary and the injector's numbers are in

@@ -763,12 +763,14 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
     for name, why in (motion_only_parameters(after, data.use_lift)
                       | lift_only_parameters(after, data.use_lift)).items():
         not_identified.setdefault(name, why)
-    poorly = poorly_identified(after, data.use_lift, not_identified)
+    # each parameter named once, with the more specific reason (not identified)
+    poorly = {n: why for n, why in poorly_identified(after, data.use_lift, not_identified).items()
+              if n not in not_identified}
     for se, combo in weak_directions(after.fit.jac, after.fit.names):
         what = " + ".join(f"{w:+.2f} {n}" for n, w in combo.items())
         notes = notes + [f"not identifiable from these data: the combination {what} "
                          f"(standard error {se:.3g} in natural units from noise alone)"]
-        for name in combo:
+        for name in (n for n in combo if n not in not_identified):
             poorly.setdefault(name, "part of a combination the data cannot fix "
                                     "(Jacobian singular value)")
     reason = unexplained_reason(after.diagnosis, search.added)
