@@ -45,12 +45,15 @@ SCAN = (0.1, 0.3, 0.6, 1.0, 2.0)   #: start strengths, multiples of the typical 
 #: An effect is added only when, at its best fit (:func:`compare` after the multi-start
 #: refit), it removes at least this share of the held-out misfit above the noise
 #: (:func:`misfit_share`, pooled over current and lift). Measured on the foreign benchmark
-#: (scripts/bench_identify.py's cases, /work/notes/i16add.md): the 14 library effects named
+#: (scripts/bench_identify.py --foreign, its 15 library-effect cases of --effect-cases 3 and
+#: effect-free #1, #5, #11, #16, #19, with this rule off): the 14 library effects named
 #: first removed 32-106 % at their best fit (lift_dependent_gas_force #0, base fit SSE/n 73,
 #: 32 %; the next lowest hysteresis #2, 68 %); effect-free #1's impact_law (the paper's model's
 #: own error on that injector) 25 %, and stop_adhesion #1's second-round
 #: lift_dependent_gas_force 11 %. The share of a screening fit is not judged: there the real
-#: effect of lift_dependent_gas_force #2 removed 19 % (100 % after the refit).
+#: effect of lift_dependent_gas_force #2 removed 19 % (100 % after the refit). Pooled, not
+#: per channel: a channel with little excess gives large shares to wrong candidates
+#: (hysteresis #2's coil_resistance: lift 49-80 %, pooled 10-16 %).
 MIN_MISFIT_SHARE = 0.3
 
 
