@@ -333,6 +333,7 @@ def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
     d = r.to_dict()
     noise_i, noise_x = 5e-3, 1e-6
     row = {**case, "knob": knob, "sense_stage": bool(seed % 2), "added": d["added_effects"],
+           "partial": d.get("partial_candidate"),
            "wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "unexplained": d["unexplained"],
            "not_identified": sorted(d["not_identified"]),
            "poorly_identified": sorted(d["poorly_identified"])}
