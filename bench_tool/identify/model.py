@@ -173,9 +173,11 @@ def effect_spec(name: str) -> ParamSpec:
     """Strength of library effect ``name`` as a linear parameter from 0 (off)."""
     cls = EFFECTS[name]
     lo_t, hi_t = cls.typical
-    # impact_law must stay below 1 (the plant's check); a lift-dependent gas force
-    # beyond 1 would reverse the gas force at full lift
-    hi = {"impact_law": 0.95, "lift_dependent_gas_force": 1.0}.get(name, 4.0 * hi_t)
+    # impact_law must stay below 1 (the plant's check). A lift-dependent gas force beyond
+    # 1 is physical (the flow force of the open seat pulls the needle toward the pole) and
+    # gets the common box: capped at 1, a foreign injector's 1.63 ended on the cap with the
+    # held-out lift still 11x the noise (benchmark, lift_dependent_gas_force case 0)
+    hi = {"impact_law": 0.95}.get(name, 4.0 * hi_t)
     return ParamSpec(f"effect.{name}", cls.unit, 0.0, 0.0, hi, False,
                      "candidate effect (ecu_emulator.plant.effects)", scale=hi_t, group="effect",
                      description=cls.summary)
