@@ -283,8 +283,9 @@ def _print_summary(d: dict, console) -> None:
         console.print(line)
     if d["effects"]:
         for e in d["effects"]:
+            shape = "".join(f", {k} {v:.3g}" for k, v in (e.get("shape") or {}).items())
             console.print(f"added [bold]{e['name']}[/bold]: {e['strength']:.4g} {e['unit']} "
-                          f"(95 % {e['ci95'][0]:.4g} … {e['ci95'][1]:.4g})")
+                          f"(95 % {e['ci95'][0]:.4g} … {e['ci95'][1]:.4g}){shape}")
     else:
         console.print("added no effect")
     console.print(f"stop: {d['stop_reason']}")

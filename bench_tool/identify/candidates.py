@@ -36,6 +36,17 @@ from .fit import FitResult, Objective, Progress, Residual, fit, information_crit
 from .metrics import diebold_mariano, effective_n_pooled
 
 SCAN = (0.1, 0.3, 0.6, 1.0, 2.0)   #: start strengths, multiples of the typical range's top
+#: Shape settings a candidate is tested with (effect -> variants; the one whose candidate
+#: fit has the lowest *training* SSE is judged on held-out data like any other): the
+#: hysteron's half-width in flux, x0.5 to x4 of the plant's default (2 uWb, a few % of
+#: the default injector's working flux). A loop's width is a property of the steel in B;
+#: in flux it grows with the iron section and with the turns the fitted model divides the
+#: flux linkage by. Measured on a foreign injector (benchmark, hysteresis case 0; its play
+#: is 3.5 uWb on 475 turns, fitted with 340): 1 / 2 / 4 / 8 uWb gave training SSE/n 2.22 /
+#: 1.68 / 1.19 / 1.47 and a cut where it showed of 1.6x / 2.2x / 12x / 2.1x.
+SHAPES: dict[str, tuple[dict[str, float], ...]] = {
+    "hysteresis": tuple({"width_Wb": w} for w in (1e-6, 2e-6, 4e-6, 8e-6)),
+}
 
 
 @dataclass
@@ -60,6 +71,8 @@ class CandidateResult:
     delta_aic: float
     accepted: bool = False
     reason: str = ""
+    #: the effect's shape settings this test used (:data:`SHAPES`; empty: the plant's)
+    shape: dict[str, float] = field(default_factory=dict)
     fit: FitResult | None = field(default=None, repr=False)
     val_residual: Residual | None = field(default=None, repr=False)
 

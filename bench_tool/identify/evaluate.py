@@ -110,7 +110,8 @@ def predict_many(space: ModelSpace, value_sets: Sequence[Mapping[str, float]],
         effects = space.build_effects(vals)
         built.append((params, effects))
         for e, s in enumerate(setups):
-            key = (space.bh_key(vals), tuple((x.name, x.strength) for x in effects), s.sim_rate_hz)
+            # the effects themselves (frozen): strength and shape settings alike
+            key = (space.bh_key(vals), effects, s.sim_rate_hz)
             jobs.setdefault(key, []).append((k, e))
     out: list[list[Prediction | None]] = [[None] * len(setups) for _ in value_sets]
     for key, members in jobs.items():

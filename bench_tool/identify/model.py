@@ -284,6 +284,9 @@ class ModelSpace:
     #: the comparison at the start: what proposed them -> values; the base fit tries
     #: them too (:mod:`.basefit`), as the comparison of two unfitted starts says little
     alternative_starts: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: shape settings of added effects (effect -> keyword -> value, e.g. the hysteron's
+    #: ``width_Wb``): chosen when the effect is tested (:mod:`.pipeline`), not fitted
+    effect_shapes: dict[str, dict[str, float]] = field(default_factory=dict)
 
     @property
     def voltage_driven(self) -> bool:
@@ -293,7 +296,8 @@ class ModelSpace:
     def copy(self) -> "ModelSpace":
         return ModelSpace(self.base, dict(self.specs), dict(self.values), tuple(self.free),
                           self.preset, list(self.notes), self.drive, self.iron,
-                          {k: dict(v) for k, v in self.alternative_starts.items()})
+                          {k: dict(v) for k, v in self.alternative_starts.items()},
+                          {k: dict(v) for k, v in self.effect_shapes.items()})
 
     # --- magnetic description
     def use_single_iron(self, knee: bool = False) -> None:
@@ -384,7 +388,8 @@ class ModelSpace:
         return dataclasses.replace(params, magnetic=dataclasses.replace(params.magnetic, **curves))
 
     def build_effects(self, values: Mapping[str, float]) -> tuple:
-        return tuple(make_effect(e, s) for e, s in self.effects_key(values))
+        return tuple(make_effect(e, s, **self.effect_shapes.get(e, {}))
+                     for e, s in self.effects_key(values))
 
 
 #: Name of the knee-shape parameter of the core's B-H curve (single iron path only).

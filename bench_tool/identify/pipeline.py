@@ -28,7 +28,7 @@ import numpy as np
 from ecu_emulator.plant import EFFECTS
 
 from .assess import Assessment, _clean, assess
-from .candidates import (CandidateOptions, CandidateResult, accept, compare, rejudge,
+from .candidates import (SHAPES, CandidateOptions, CandidateResult, accept, compare, rejudge,
                          scan_strength, test_candidate)
 from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, score_tests
 from .events import EventSetup, OffStage, setup_event
@@ -129,6 +129,7 @@ class IdentifyResult:
             key = f"effect.{name}"
             effects.append({"name": name, "strength": after.fit.values[key],
                             "unit": after.space.specs[key].unit,
+                            "shape": dict(after.space.effect_shapes.get(name, {})),
                             "ci95": list(after.fit.ci95.get(key, (math.nan, math.nan))),
                             "summary": EFFECTS[name].summary})
         d = {
@@ -430,20 +431,28 @@ def stop_reason_before_round(search: Search, pool: Sequence[str], opts: Identify
 def test_candidates(names: Sequence[str], round_no: int, current: ModelState, data: LoopData,
                     opts: IdentifyOptions, progress: Progress | None, report_only: bool = False,
                     prior_start: Mapping[str, float] | None = None) -> list[CandidateResult]:
-    """Test every candidate on top of ``current``; mark the accepted ones."""
+    """Test every candidate on top of ``current``; mark the accepted ones. A candidate with
+    shape settings (:data:`.candidates.SHAPES`) is tested with each; the variant with the
+    lowest training SSE stands for it."""
     out = []
-    cols, starts, spaces = {}, {}, {}
+    variants: dict[str, list[tuple[dict, ModelSpace, float, np.ndarray, float]]] = {}
+    cols = {}
     for name in names:
-        sp = current.space.copy()
-        sp.add_effect(name, 0.0, free=False)
-        sp.values = dict(current.fit.values) | {f"effect.{name}": 0.0}
-        start, _, col, _ = scan_strength(data.objective(sp), sp.values, name)
-        cols[name], starts[name], spaces[name] = col, start, sp
+        for shape in SHAPES.get(name, ({},)):
+            sp = current.space.copy()
+            sp.add_effect(name, 0.0, free=False)
+            if shape:
+                sp.effect_shapes[name] = dict(shape)
+            sp.values = dict(current.fit.values) | {f"effect.{name}": 0.0}
+            start, sse, col, _ = scan_strength(data.objective(sp), sp.values, name)
+            variants.setdefault(name, []).append((dict(shape), sp, start, col, sse))
+        # the score test (the order of testing) with the variant the scan liked best
+        cols[name] = min(variants[name], key=lambda v: v[4])[3]
     scores = score_tests(current.fit.jac, current.fit.fun, cols)
     current.diagnosis.scores = dict(scores)
     for name in sorted(names, key=lambda n: -scores[n]):
-        sp = spaces[name]
-        if not np.any(cols[name]):
+        if not any(np.any(v[3]) for v in variants[name]):
+            sp = variants[name][0][1]
             out.append(CandidateResult(
                 name=name, round=round_no, strength=0.0, ci95=(0.0, 0.0),
                 unit=sp.specs[f"effect.{name}"].unit, key_params=(), score=0.0,
@@ -452,9 +461,17 @@ def test_candidates(names: Sequence[str], round_no: int, current: ModelState, da
                 accepted=False, reason="no influence on these data (the effect cannot act in "
                                        "what was recorded)"))
             continue
-        c = test_candidate(name, round_no, data.objective(sp), data.objective(sp, held_out=True),
-                           current.fit, current.val_residual, scores[name], cols[name],
-                           starts[name], opts.candidate, progress, prior_start=prior_start)
+        c = None
+        for shape, sp, start, col, _ in variants[name]:
+            if not np.any(col):
+                continue
+            got = test_candidate(name, round_no, data.objective(sp),
+                                 data.objective(sp, held_out=True), current.fit,
+                                 current.val_residual, scores[name], col, start, opts.candidate,
+                                 progress, prior_start=prior_start)
+            got.shape = shape
+            if c is None or got.train_sse < c.train_sse:
+                c = got
         if report_only:
             c.accepted, c.reason = False, "not tried for adding: residual already at the noise level"
         else:
@@ -503,6 +520,8 @@ def refit_with(best: CandidateResult, search: Search, base: BaseStage, data: Loo
     for name in added:
         if f"effect.{name}" not in sp.specs:
             sp.add_effect(name, best.fit.values.get(f"effect.{name}", 0.0), free=False)
+    if best.shape:
+        sp.effect_shapes[best.name] = dict(best.shape)
     sp.values = dict(search.current.fit.values) | dict(best.fit.values)
     names = list(base.keep) + [f"effect.{n}" for n in added]
     train = data.objective(sp)

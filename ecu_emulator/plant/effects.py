@@ -81,16 +81,26 @@ class FluxLeakage(Effect):
 class Hysteresis(Effect):
     """Rate-independent magnetic hysteresis: one play hysteron in the MMF.
 
-    Strength: coercive MMF [A] (ampere-turns). The play half-width is fixed at
-    2 uWb (a few % of the working flux), so the loop closes within the current
-    rise.
+    Strength: coercive MMF [A] (ampere-turns). ``width_Wb`` is the play's
+    half-width (a shape setting, not a strength): 2 uWb by default, a few % of
+    the default injector's working flux, so the loop closes within the current
+    rise. The width of a real steel's loop is a property of the material in B,
+    so in flux it grows with the iron section (and, in a fitted model, with the
+    turns the flux linkage is divided by): the fitting loop chooses it per
+    injector (``bench_tool.identify``).
     """
 
     name: ClassVar[str] = "hysteresis"
     unit: ClassVar[str] = "A"
     summary: ClassVar[str] = "magnetic hysteresis: a coercive MMF that follows the flux history"
     typical: ClassVar[tuple[float, float]] = (10.0, 60.0)
-    width_Wb: ClassVar[float] = 2e-6
+    width_Wb: float = 2e-6
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (np.isfinite(self.width_Wb) and self.width_Wb > 0):
+            raise ValueError(f"effect hysteresis: width_Wb = {self.width_Wb!r} must be a finite "
+                             "number > 0")
 
     def apply(self, p: np.ndarray) -> None:
         p[k.P_HYST_MMF] = self.strength
@@ -176,9 +186,11 @@ EFFECTS: MappingProxyType = MappingProxyType({cls.name: cls for cls in (
     CoilResistance, ImpactLaw)})
 
 
-def make_effect(name: str, strength: float) -> Effect:
-    """The library effect ``name`` at ``strength``; ValueError for an unknown name."""
+def make_effect(name: str, strength: float, **shape: float) -> Effect:
+    """The library effect ``name`` at ``strength`` (``shape``: its shape settings, such as
+    :attr:`Hysteresis.width_Wb`); ValueError for an unknown name."""
     try:
-        return EFFECTS[name](strength)
+        cls = EFFECTS[name]
     except KeyError:
         raise ValueError(f"unknown effect {name!r}; known: {', '.join(EFFECTS)}") from None
+    return cls(strength, **shape)
