@@ -19,6 +19,10 @@ parameter. Testing it:
 
 :func:`accept` is the rule: gain >= ``min_gain``, noise-test p-value <
 ``alpha`` and BIC lower. An effect that fails any of them is not added.
+
+An effect with shape settings (:data:`SHAPES`: the hysteron's width) is
+tested once per setting; the setting whose candidate fit has the lowest
+training SSE stands for the effect (:func:`.pipeline.test_candidates`).
 """
 
 from __future__ import annotations
