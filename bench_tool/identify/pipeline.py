@@ -472,6 +472,7 @@ def test_candidates(names: Sequence[str], round_no: int, current: ModelState, da
             got.shape = shape
             if c is None or got.train_sse < c.train_sse:
                 c = got
+        assert c is not None            # some variant has an influence (checked above)
         if report_only:
             c.accepted, c.reason = False, "not tried for adding: residual already at the noise level"
         else:
