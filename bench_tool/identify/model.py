@@ -173,9 +173,11 @@ def effect_spec(name: str) -> ParamSpec:
     """Strength of library effect ``name`` as a linear parameter from 0 (off)."""
     cls = EFFECTS[name]
     lo_t, hi_t = cls.typical
-    # impact_law must stay below 1 (the plant's check); a lift-dependent gas force
-    # beyond 1 would reverse the gas force at full lift
-    hi = {"impact_law": 0.95, "lift_dependent_gas_force": 1.0}.get(name, 4.0 * hi_t)
+    # impact_law must stay below 1 (the plant's check). A lift-dependent gas force beyond
+    # 1 is physical (the flow force of the open seat pulls the needle toward the pole) and
+    # gets the common box: capped at 1, a foreign injector's 1.63 ended on the cap with the
+    # held-out lift still 11x the noise (benchmark, lift_dependent_gas_force case 0)
+    hi = {"impact_law": 0.95}.get(name, 4.0 * hi_t)
     return ParamSpec(f"effect.{name}", cls.unit, 0.0, 0.0, hi, False,
                      "candidate effect (ecu_emulator.plant.effects)", scale=hi_t, group="effect",
                      description=cls.summary)
@@ -282,6 +284,9 @@ class ModelSpace:
     #: the comparison at the start: what proposed them -> values; the base fit tries
     #: them too (:mod:`.basefit`), as the comparison of two unfitted starts says little
     alternative_starts: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: shape settings of added effects (effect -> keyword -> value, e.g. the hysteron's
+    #: ``width_Wb``): chosen when the effect is tested (:mod:`.pipeline`), not fitted
+    effect_shapes: dict[str, dict[str, float]] = field(default_factory=dict)
 
     @property
     def voltage_driven(self) -> bool:
@@ -291,7 +296,8 @@ class ModelSpace:
     def copy(self) -> "ModelSpace":
         return ModelSpace(self.base, dict(self.specs), dict(self.values), tuple(self.free),
                           self.preset, list(self.notes), self.drive, self.iron,
-                          {k: dict(v) for k, v in self.alternative_starts.items()})
+                          {k: dict(v) for k, v in self.alternative_starts.items()},
+                          {k: dict(v) for k, v in self.effect_shapes.items()})
 
     # --- magnetic description
     def use_single_iron(self, knee: bool = False) -> None:
@@ -382,7 +388,8 @@ class ModelSpace:
         return dataclasses.replace(params, magnetic=dataclasses.replace(params.magnetic, **curves))
 
     def build_effects(self, values: Mapping[str, float]) -> tuple:
-        return tuple(make_effect(e, s) for e, s in self.effects_key(values))
+        return tuple(make_effect(e, s, **self.effect_shapes.get(e, {}))
+                     for e, s in self.effects_key(values))
 
 
 #: Name of the knee-shape parameter of the core's B-H curve (single iron path only).
