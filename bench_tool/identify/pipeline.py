@@ -35,7 +35,7 @@ from .candidates import (SHAPES, CandidateOptions, CandidateResult, Verdict, acc
                          rejudge, scan_strength, test_candidate)
 from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, score_tests
 from .events import EventSetup, OffStage, setup_event
-from .basefit import fit_base
+from .basefit import LHS_STARTS, StartRecord, fit_base, lhs_starts, multi_start
 from .initial import initialise
 from .fit import (FitResult, Objective, Progress, Weights, consider, fit, identifiable,
                   jacobian, weak_directions)
@@ -523,7 +523,12 @@ def refit_with(best: CandidateResult, search: Search, base: BaseStage, data: Loo
     """Every baseline parameter and every added effect (``best`` included) refitted from several
     starts: the candidate's solution and the current values with the candidate's strength
     scaled by :data:`REFIT_STRENGTHS` (the bounce dynamics have local minima in the damping
-    that a start with too little of the effect falls into)."""
+    that a start with too little of the effect falls into), then the base fit's multi-start
+    (:func:`.basefit.multi_start`) from a Latin hypercube around the best of those. The
+    effect is judged at this fit (the misfit-share rule), so a basin the refit misses costs
+    the effect: measured on the foreign benchmark's lift_dependent_gas_force #2 (strength
+    0.395 against the truth's 0.408), the four full refits ended where the effect removed
+    18 % of the held-out misfit above the noise (and the current got worse)."""
     added = search.added + [best.name]
     eff_key = f"effect.{best.name}"
     sp = search.current.space.copy()
@@ -541,21 +546,30 @@ def refit_with(best: CandidateResult, search: Search, base: BaseStage, data: Loo
         st = dict(base.start_values) | {f"effect.{n}": sp.values[f"effect.{n}"] for n in added}
         st[eff_key] = float(np.clip(factor * sp.values[eff_key], spec.lo, spec.hi))
         starts.append((f"start values, {best.name} x{factor:g}", st))
-    best_state = _state(sp, best.fit, data, train)
-    best_sse = best.fit.sse
+    best_fit = best.fit
     for what, start in starts:
         refit = fit(train, names, start=start, max_iter=opts.max_iter, progress=progress,
                     label=f"refit with {', '.join(added)} from the {what}")
-        if refit.sse < best_sse:
-            best_sse = refit.sse
-            best_state = _state(sp, refit, data, train)
-    return best_state
+        if refit.sse < best_fit.sse:
+            best_fit = refit
+    around = lhs_starts(sp, names, best_fit.values, LHS_STARTS, 1.0, "hypercube")
+    if around:
+        records: list[StartRecord] = []
+        refit = multi_start(train, names, around, opts.max_iter, records, progress)
+        if refit.sse < best_fit.sse:
+            best_fit = refit
+    return _state(sp, best_fit, data, train)
 
 
 def backward_check(best: CandidateResult, with_it: ModelState, search: Search, data: LoopData,
                    opts: IdentifyOptions, progress: Progress) -> tuple[Verdict, ModelState]:
     """The model without the new effect refitted from the final solution: is it as good on
     held-out data? (A multi-start may have found a basin where the effect is not needed.)
+    The effect is judged against the best fit of the model without it: that refit or the
+    current model, whichever has the lower training SSE (a refit that ends in a worse basin
+    than the current model would credit the effect with the difference: measured on the
+    foreign effect-free #1, whose impact_law "removed" 90 % of the misfit of such a refit
+    while the held-out lift rose from 1.19 to 1.30x the noise).
     Returns (the rule's verdict on keeping the effect, the state without it)."""
     eff_key = f"effect.{best.name}"
     without = search.current.space
@@ -565,6 +579,8 @@ def backward_check(best: CandidateResult, with_it: ModelState, search: Search, d
                max_iter=opts.max_iter, progress=progress,
                label=f"  control: refit without {best.name}")
     back_state = _state(without, back, data, train)
+    if not back_state.fit.sse < search.current.fit.sse:
+        back_state = search.current
     return compare(with_it, back_state, 1, opts.candidate), back_state
 
 
