@@ -78,7 +78,8 @@ def _candidate(before: Residual, after: Residual, **kw) -> CandidateResult:
                   val_gain=1.0 - after.sse / before.sse, noise_z=10.0, noise_p=1e-9, dm_stat=5.0,
                   dm_p=1e-6, delta_bic=-50.0, delta_aic=-52.0, misfit_share=share.total,
                   misfit_share_current=share.current, misfit_share_lift=share.lift,
-                  fit=SimpleNamespace(n_obs=2 * N, n_eff=N), val_residual=after)
+                  fit=SimpleNamespace(sse=0.9 * before.sse, n_obs=2 * N, n_eff=N),
+                  val_residual=after)
     return CandidateResult(**(fields | kw))
 
 

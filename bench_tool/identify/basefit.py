@@ -288,13 +288,14 @@ def lhs_starts(space: ModelSpace, names: Sequence[str], centre: Mapping[str, flo
 
 def multi_start(train: Objective, names: Sequence[str], starts: Mapping[str, Mapping[str, float]],
                 max_iter: int, records: list[StartRecord],
-                progress: Progress | None = None) -> FitResult:
+                progress: Progress | None = None, what: str = "paper's model") -> FitResult:
     """A short fit from each start, the :data:`POLISHED` best fitted to the end; the fit
-    with the lowest SSE. Appends one :class:`StartRecord` per start to ``records``."""
+    with the lowest SSE. Appends one :class:`StartRecord` per start to ``records``;
+    ``what`` names the model in the progress labels."""
     short: list[tuple[FitResult, StartRecord]] = []
     for label, st in starts.items():
         got = fit(train, names, start=st, max_iter=SHORT_ITER, progress=progress,
-                  label=f"fit: paper's model from {label}")
+                  label=f"fit: {what} from {label}")
         rec = StartRecord(label, got.sse_per_sample)
         records.append(rec)
         short.append((got, rec))
@@ -302,7 +303,7 @@ def multi_start(train: Objective, names: Sequence[str], starts: Mapping[str, Map
     best: FitResult | None = None
     for got, rec in short[:POLISHED]:
         done = fit(train, names, start=got.values, max_iter=max_iter, progress=progress,
-                   label=f"fit: paper's model, polishing the start from {rec.label}")
+                   label=f"fit: {what}, polishing the start from {rec.label}")
         if done.sse > got.sse:
             done = got
         rec.polished_sse_per_sample = done.sse_per_sample

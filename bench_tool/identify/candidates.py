@@ -306,7 +306,7 @@ def accept(c: CandidateResult, opts: CandidateOptions) -> Verdict:
     """:func:`verdict` for a tested candidate (a screening fit) with a fitted strength above 0."""
     share = MisfitShare(c.misfit_share, c.misfit_share_current, c.misfit_share_lift)
     v = verdict(c.val_gain, c.noise_p, c.delta_bic, share, opts, at_best_fit=False)
-    if (v.ok or v.partial) and c.strength <= 0:
+    if v.ok and c.strength <= 0:
         return Verdict(False, "fitted strength is 0")
     return v
 
@@ -315,13 +315,7 @@ def rejudge(c: CandidateResult, current: FitResult, current_val: Residual,
             opts: CandidateOptions) -> Verdict:
     """:func:`verdict` for candidate ``c`` (a screening fit) against another (better)
     current model."""
-    gain = 1.0 - c.val_sse / current_val.sse if current_val.sse > 0 else 0.0
-    _, p = noise_test(current_val, c.val_residual)
-    n, n_eff = c.fit.n_obs, c.fit.n_eff
-    _, bic_c = information_criteria(c.train_sse, n, n_eff, 1)
-    _, bic_0 = information_criteria(current.sse, n, n_eff, 0)
-    return verdict(gain, p, bic_c - bic_0, misfit_share(current_val, c.val_residual), opts,
-                   at_best_fit=False)
+    return _judge(c.fit, c.val_residual, current, current_val, 1, opts, at_best_fit=False)
 
 
 def compare(with_state, without_state, extra_params: int,
@@ -329,10 +323,16 @@ def compare(with_state, without_state, extra_params: int,
     """:func:`verdict` for two fitted models (``.fit`` and ``.val_residual``), the one with
     ``extra_params`` more parameters at its best fit: does it pay on held-out data and explain
     a substantial share of the other's misfit?"""
-    f1, f0 = with_state.fit, without_state.fit
-    r1, r0 = with_state.val_residual, without_state.val_residual
+    return _judge(with_state.fit, with_state.val_residual, without_state.fit,
+                  without_state.val_residual, extra_params, opts, at_best_fit=True)
+
+
+def _judge(f1: FitResult, r1: Residual, f0: FitResult, r0: Residual, extra_params: int,
+           opts: CandidateOptions, at_best_fit: bool) -> Verdict:
+    """:func:`verdict` for model 1 (fit ``f1``, held-out residual ``r1``, ``extra_params``
+    more parameters) against model 0; BIC on model 1's observations."""
     gain = 1.0 - r1.sse / r0.sse if r0.sse > 0 else 0.0
     _, p = noise_test(r0, r1)
     _, bic_1 = information_criteria(f1.sse, f1.n_obs, f1.n_eff, extra_params)
     _, bic_0 = information_criteria(f0.sse, f1.n_obs, f1.n_eff, 0)
-    return verdict(gain, p, bic_1 - bic_0, misfit_share(r0, r1), opts, at_best_fit=True)
+    return verdict(gain, p, bic_1 - bic_0, misfit_share(r0, r1), opts, at_best_fit=at_best_fit)

@@ -15,9 +15,7 @@ the cycles until the energy is within 10 % of the achievable reduction.
 
 from __future__ import annotations
 
-import dataclasses
-
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -46,7 +44,7 @@ def write_lut(result, out: str | Path, quick: bool = False) -> dict:
     table = calibrate_table(params, effects, quick)
     paths = table.save(out)
     return {"path": str(paths[0]), "onset_path": str(paths[1]), "quick": quick,
-            "effects": [{"name": e.name} | dataclasses.asdict(e) for e in effects]}
+            "effects": [{"name": e.name} | asdict(e) for e in effects]}
 
 
 @dataclass

@@ -24,7 +24,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -437,6 +437,16 @@ def stop_reason_before_round(search: Search, pool: Sequence[str], opts: Identify
     return ""
 
 
+class _Variant(NamedTuple):
+    """One shape setting of a candidate, scanned (:func:`.candidates.scan_strength`)."""
+
+    shape: dict[str, float]
+    space: ModelSpace
+    start: float                #: the scan's start strength
+    column: np.ndarray          #: the effect's sensitivity column (score test)
+    scan_sse: float
+
+
 def test_candidates(names: Sequence[str], round_no: int, current: ModelState, data: LoopData,
                     opts: IdentifyOptions, progress: Progress | None, report_only: bool = False,
                     prior_start: Mapping[str, float] | None = None) -> list[CandidateResult]:
@@ -444,7 +454,7 @@ def test_candidates(names: Sequence[str], round_no: int, current: ModelState, da
     shape settings (:data:`.candidates.SHAPES`) is tested with each; the variant with the
     lowest training SSE stands for it."""
     out = []
-    variants: dict[str, list[tuple[dict, ModelSpace, float, np.ndarray, float]]] = {}
+    variants: dict[str, list[_Variant]] = {}
     cols = {}
     for name in names:
         for shape in SHAPES.get(name, ({},)):
@@ -454,14 +464,14 @@ def test_candidates(names: Sequence[str], round_no: int, current: ModelState, da
                 sp.effect_shapes[name] = dict(shape)
             sp.values = dict(current.fit.values) | {f"effect.{name}": 0.0}
             start, sse, col, _ = scan_strength(data.objective(sp), sp.values, name)
-            variants.setdefault(name, []).append((dict(shape), sp, start, col, sse))
+            variants.setdefault(name, []).append(_Variant(dict(shape), sp, start, col, sse))
         # the score test (the order of testing) with the variant the scan liked best
-        cols[name] = min(variants[name], key=lambda v: v[4])[3]
+        cols[name] = min(variants[name], key=lambda v: v.scan_sse).column
     scores = score_tests(current.fit.jac, current.fit.fun, cols)
     current.diagnosis.scores = dict(scores)
     for name in sorted(names, key=lambda n: -scores[n]):
-        if not any(np.any(v[3]) for v in variants[name]):
-            sp = variants[name][0][1]
+        if not any(np.any(v.column) for v in variants[name]):
+            sp = variants[name][0].space
             out.append(CandidateResult(
                 name=name, round=round_no, strength=0.0, ci95=(0.0, 0.0),
                 unit=sp.specs[f"effect.{name}"].unit, key_params=(), score=0.0,
@@ -471,14 +481,14 @@ def test_candidates(names: Sequence[str], round_no: int, current: ModelState, da
                                        "what was recorded)"))
             continue
         c = None
-        for shape, sp, start, col, _ in variants[name]:
-            if not np.any(col):
+        for v in variants[name]:
+            if not np.any(v.column):
                 continue
-            got = test_candidate(name, round_no, data.objective(sp),
-                                 data.objective(sp, held_out=True), current.fit,
-                                 current.val_residual, scores[name], col, start, opts.candidate,
-                                 progress, prior_start=prior_start)
-            got.shape = shape
+            got = test_candidate(name, round_no, data.objective(v.space),
+                                 data.objective(v.space, held_out=True), current.fit,
+                                 current.val_residual, scores[name], v.column, v.start,
+                                 opts.candidate, progress, prior_start=prior_start)
+            got.shape = v.shape
             if c is None or got.train_sse < c.train_sse:
                 c = got
         assert c is not None            # some variant has an influence (checked above)
@@ -555,7 +565,8 @@ def refit_with(best: CandidateResult, search: Search, base: BaseStage, data: Loo
     around = lhs_starts(sp, names, best_fit.values, LHS_STARTS, 1.0, "hypercube")
     if around:
         records: list[StartRecord] = []
-        refit = multi_start(train, names, around, opts.max_iter, records, progress)
+        refit = multi_start(train, names, around, opts.max_iter, records, progress,
+                            what=f"the model with {', '.join(added)}")
         if refit.sse < best_fit.sse:
             best_fit = refit
     return _state(sp, best_fit, data, train)
