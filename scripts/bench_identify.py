@@ -368,7 +368,7 @@ def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
     row["base_fit"] = {k: b.get(k) for k in (
         "starts_tried", "retried", "sse_per_sample", "far_from_noise", "short_sse_per_sample_min",
         "short_sse_per_sample_median", "short_sse_per_sample_max", "wall_s", "cpu_s")}
-    row["magnetics"] = next((n for n in d["notes"] if n.startswith("magnetic description")), "")
+    row["magnetics"] = " | ".join(n for n in d["notes"] if n.startswith("magnetic description"))
     return row
 
 

@@ -150,14 +150,17 @@ def test_current_only_names_the_stroke_it_cannot_fix(current_only0):
 
 
 def test_current_only_names_every_parameter_far_off_the_truth(current_only0):
-    """The same fit: its held-out current is several times the noise (the paper's model is
-    not the truth's), and the parameters the current sees only through that model are off
-    (turns -42 %, spring +76 %, mass -21 %) with data-alone standard errors as small as
-    0.08 % (the turns). Every shared parameter more than 20 % off the truth must be named,
-    the mechanics as seen only through the motion, and the reasons must say the model is not
+    """The same fit. With the paper's three materials its held-out current was 8x the noise
+    and the parameters the current sees only through that model were off (turns -42 %,
+    spring +76 %, mass -21 %) with data-alone standard errors as small as 0.08 %. The base
+    fit with one iron path (chosen on the held-out events) comes near the noise, but its
+    turns and areas scale out together: the turns ended 112 % off at a 2.9 % standard
+    error. Every shared parameter more than 20 % off the truth must be named, the turns
+    with that scale, the mechanics as seen only through the motion of a model that is not
     exact; the resistance stays unnamed (above)."""
     d, inj = current_only0
-    assert d["after"]["current_rms_A"] > 1.1 * d["noise"]["current_A"]
+    assert 1.1 * d["noise"]["current_A"] < d["after"]["current_rms_A"] < 2 * d["noise"]["current_A"]
+    assert any("chosen: single" in n for n in d["notes"]), d["notes"]
     named = {**d["poorly_identified"], **d["not_identified"]}
     bench = _bench()
     far = {}
@@ -170,6 +173,7 @@ def test_current_only_names_every_parameter_far_off_the_truth(current_only0):
     assert "coil.n_turns" in far, far
     missed = {n: e for n, e in far.items() if n not in named}
     assert not missed, (missed, named)
-    assert "not exact" in named["coil.n_turns"] and "held parameters" in named["coil.n_turns"]
+    assert "scale out together" in named["coil.n_turns"]
+    assert d["parameters"]["coil.n_turns"].get("ci95") is None
     for name in ("mechanics.mass_kg", "mechanics.f_preload_N"):
         assert name in d["not_identified"] and "through the motion" in d["not_identified"][name]

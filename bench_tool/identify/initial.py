@@ -328,6 +328,7 @@ def choose_magnetics(space: ModelSpace, setups, masks, val_setups, val_masks, si
     else:
         variants = MAGNETIC_VARIANTS
     rows = []
+    descriptions = {}
     for variant in variants:
         sp = space.copy()
         apply_variant(sp, variant)
@@ -339,6 +340,8 @@ def choose_magnetics(space: ModelSpace, setups, masks, val_setups, val_masks, si
             vals, rms1 = dict(sp.values), rms0
         err = static_current(sp, vals, val_pts) - val_pts.i_A
         rows.append((variant, names, vals, rms1, float(np.sqrt(np.mean(err ** 2)) / sigma_i_A)))
+        sp.values.update({n: vals[n] for n in names})
+        descriptions[variant] = sp.magnetics()
     chosen = rows[0]
     for row in rows[1:]:
         if row[4] < (1 - VARIANT_GAIN) * chosen[4]:
@@ -347,6 +350,10 @@ def choose_magnetics(space: ModelSpace, setups, masks, val_setups, val_masks, si
     apply_variant(space, variant)
     for n in names:
         space.values[n] = vals[n]
+    # the static points are a few hundred samples at two stops: the dynamic fit has the
+    # last word on the description (measured: SSE/n 1.38 with the one chosen here, 1.04
+    # with another, on an injector of the benchmark)
+    space.magnetic_alternatives = {v: d for v, d in descriptions.items() if v != variant}
     table = "; ".join(f"{v}: {tr:.3g} (train) / {va:.3g} (held out)" for v, _, _, tr, va in rows)
     return [f"magnetic description from {pts.i_A.size} psi-i points at the two stops, static "
             f"current error in noise levels: {table}; chosen: {variant} ("
@@ -451,6 +458,11 @@ def _kept_if_better(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequ
     if trial.iron == space.iron and set(trial.specs) == set(space.specs):
         what = "the values before the static psi-i fit" if kept else "the static psi-i fit"
         space.alternative_starts[what] = loser
+    # every description the step fitted stays a candidate of the dynamic fit
+    space.magnetic_alternatives = {
+        v: d for v, d in trial.magnetic_alternatives.items() if v != space.magnetic_variant}
+    if trial.magnetic_variant != space.magnetic_variant and not kept:
+        space.magnetic_alternatives[trial.magnetic_variant] = trial.magnetics()
     if not kept:
         return [notes[0] + "; not kept: the start values before it fit the training events "
                            "better (kept as a further start of the base fit)"]

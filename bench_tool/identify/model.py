@@ -259,6 +259,25 @@ PRESETS = ("injector", "msl-solenoid")
 DRIVES = ("recorded", "sense-stage", "pattern")
 
 
+@dataclass(frozen=True)
+class MagneticDescription:
+    """One magnetic description of a :class:`ModelSpace` (``variant``: a name of
+    :data:`.initial.MAGNETIC_VARIANTS`), as its specs, values and free set of the
+    magnetic parameters and the turns (:func:`_is_magnetic`): what
+    :meth:`ModelSpace.set_magnetics` puts into a space whose mechanics stay as they are."""
+
+    variant: str
+    iron: str
+    specs: Mapping[str, "ParamSpec"]
+    values: Mapping[str, float]
+    free: tuple[str, ...]
+
+
+def _is_magnetic(name: str) -> bool:
+    """Part of a magnetic description: the circuit's parameters and the turns."""
+    return name.startswith("magnetic.") or name == "coil.n_turns"
+
+
 @dataclass
 class ModelSpace:
     """All model parameters: specs by name, current values, the free set.
@@ -287,6 +306,10 @@ class ModelSpace:
     #: shape settings of added effects (effect -> keyword -> value, e.g. the hysteron's
     #: ``width_Wb``): chosen when the effect is tested (:mod:`.pipeline`), not fitted
     effect_shapes: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: the magnetic descriptions the data's static psi-i fit gave but did not choose
+    #: (variant -> description): the base fit is run with them too when the chosen one
+    #: leaves the held-out data above the noise (:func:`.pipeline.fit_paper_model`)
+    magnetic_alternatives: dict[str, MagneticDescription] = field(default_factory=dict)
 
     @property
     def voltage_driven(self) -> bool:
@@ -297,12 +320,17 @@ class ModelSpace:
         return ModelSpace(self.base, dict(self.specs), dict(self.values), tuple(self.free),
                           self.preset, list(self.notes), self.drive, self.iron,
                           {k: dict(v) for k, v in self.alternative_starts.items()},
-                          {k: dict(v) for k, v in self.effect_shapes.items()})
+                          {k: dict(v) for k, v in self.effect_shapes.items()},
+                          dict(self.magnetic_alternatives))
 
     # --- magnetic description
     def use_single_iron(self, knee: bool = False) -> None:
         """One iron path (:attr:`iron` ``single``) with the core's area free; with ``knee``
-        the core's B-H curve gets a knee-shape parameter (:func:`knee_bh_curve`)."""
+        the core's B-H curve gets a knee-shape parameter (:func:`knee_bh_curve`).
+
+        With one iron path of free area the circuit has a scale the terminals do not
+        see (:data:`SINGLE_IRON_SCALE`); the fit may end anywhere along it and the report
+        names its parameters (:func:`.pipeline.report`)."""
         self.iron = "single"
         extra = ["magnetic.a_core_m2"]
         if knee:
@@ -315,6 +343,31 @@ class ModelSpace:
         a = self.specs["magnetic.a_core_m2"]
         self.specs["magnetic.a_core_m2"] = dataclasses.replace(a, lo=a.prior / 20, hi=a.prior * 20)
         self.free = tuple(self.free) + tuple(n for n in extra if n not in self.free)
+
+    @property
+    def magnetic_variant(self) -> str:
+        """The name of this space's magnetic description (:data:`.initial.MAGNETIC_VARIANTS`)."""
+        if self.iron == "single":
+            return "single-knee" if KNEE in self.specs else "single"
+        return "paper"
+
+    def magnetics(self) -> MagneticDescription:
+        """This space's magnetic description, to be put into another space later."""
+        names = [n for n in self.specs if _is_magnetic(n)]
+        return MagneticDescription(self.magnetic_variant, self.iron,
+                                   {n: self.specs[n] for n in names},
+                                   {n: self.values[n] for n in names},
+                                   tuple(n for n in self.free if _is_magnetic(n)))
+
+    def set_magnetics(self, desc: MagneticDescription) -> None:
+        """Replace the magnetic description (parameters, boxes, free set) by ``desc``."""
+        for n in [n for n in self.specs if _is_magnetic(n)]:
+            del self.specs[n]
+            self.values.pop(n, None)
+        self.specs.update(desc.specs)
+        self.values.update(desc.values)
+        self.free = tuple(n for n in self.free if not _is_magnetic(n)) + desc.free
+        self.iron = desc.iron
 
     # --- effects
     @property
@@ -391,6 +444,13 @@ class ModelSpace:
         return tuple(make_effect(e, s, **self.effect_shapes.get(e, {}))
                      for e, s in self.effects_key(values))
 
+
+#: The parameters of one iron path that scale out together: N -> s N, A_gap -> A_gap / s^2,
+#: A_core -> A_core / s, (mu_r - 1) -> (mu_r - 1) / s give the same flux linkage, current and
+#: force (only the vacuum slope mu_0 H of deep saturation tells them apart). Measured: a
+#: current-only fit ended with the turns 112 % off the truth at a 2.9 % standard error.
+SINGLE_IRON_SCALE = ("coil.n_turns", "magnetic.a_gap_m2", "magnetic.a_core_m2",
+                     "magnetic.core.mu_r")
 
 #: Name of the knee-shape parameter of the core's B-H curve (single iron path only).
 KNEE = "magnetic.core.knee"

@@ -8,6 +8,11 @@ the ``--validate`` files, or else every third event of the input
 single event, the last third of its record (a time split: the model is
 fitted on the first two thirds and must predict the rest).
 
+The magnetic description (:data:`.initial.MAGNETIC_VARIANTS`) is first chosen on
+the static psi-i points (:func:`.initial.choose_magnetics`); where the base fit
+with it leaves the held-out data above the noise, the base fit is run with the
+other descriptions too and the held-out SSE decides (:func:`fit_paper_model`).
+
 Stopping rules (no false discoveries): a candidate is added only when it
 lowers the held-out SSE by ``min_gain`` *and* significantly (noise test
 p < ``alpha``) *and* lowers BIC *and* removes a substantial share of the
@@ -36,13 +41,15 @@ from .candidates import (SHAPES, CandidateOptions, CandidateResult, Verdict, acc
 from .diagnose import Diagnosis, PhaseComparison, compare_in_phase, diagnose, score_tests
 from .events import EventSetup, OffStage, setup_event
 from .basefit import LHS_STARTS, StartRecord, fit_base, lhs_starts, multi_start
-from .initial import initialise
+from .initial import MAGNETIC_VARIANTS, initialise
 from .fit import (FitResult, Objective, Progress, Weights, consider, fit, identifiable,
                   jacobian, weak_directions)
 from .measurement import Measurement, read_measurement
 from .metrics import noise_sigma
-from .model import DRIVES, ModelError, ModelSpace, make_space
+from .model import DRIVES, SINGLE_IRON_SCALE, ModelError, ModelSpace, make_space
 
+#: A richer magnetic description must cut the held-out SSE of the base fit by this share.
+DESCRIPTION_GAIN = 0.05
 #: Held-out residual RMS within this factor of the noise: nothing left to explain.
 NOISE_RATIO = 1.1
 #: Start strengths of the final refit from the prior, as multiples of the candidate's.
@@ -390,6 +397,37 @@ def screen_parameters(space: ModelSpace, data: LoopData, max_se: float) -> tuple
 
 
 def fit_paper_model(space: ModelSpace, data: LoopData, opts: IdentifyOptions,
+                    progress: Progress) -> BaseStage:
+    """The base fit (:func:`fit_description`) with the magnetic description the static
+    psi-i fit chose; where that leaves the held-out data above the noise, with each
+    other description of :attr:`.model.ModelSpace.magnetic_alternatives` too, and the
+    one with the lowest held-out SSE is kept (a richer one of
+    :data:`.initial.MAGNETIC_VARIANTS` only when it cuts it by :data:`DESCRIPTION_GAIN`)."""
+    stage = fit_description(space, data, opts, progress)
+    if _at_noise(stage.state.diagnosis) or not space.magnetic_alternatives:
+        return stage
+    fitted = {space.magnetic_variant: stage}
+    for variant, desc in space.magnetic_alternatives.items():
+        alt = space.copy()
+        alt.set_magnetics(desc)
+        alt.magnetic_alternatives = {}
+        fitted[variant] = fit_description(alt, data, opts, progress)
+    sse = {v: st.state.val_residual.sse / max(st.state.val_residual.n, 1)
+           for v, st in fitted.items()}
+    order = [v for v in MAGNETIC_VARIANTS if v in fitted]
+    chosen = order[0]
+    for v in order[1:]:
+        if sse[v] < (1 - DESCRIPTION_GAIN) * sse[chosen]:
+            chosen = v
+    best = fitted[chosen]
+    best.notes.append(
+        f"magnetic description chosen on the held-out events after a base fit with each "
+        f"(the static psi-i fit chose {space.magnetic_variant}): held-out SSE/n "
+        + ", ".join(f"{v} {sse[v]:.3g}" for v in order) + f"; chosen: {chosen}")
+    return best
+
+
+def fit_description(space: ModelSpace, data: LoopData, opts: IdentifyOptions,
                     progress: Progress) -> BaseStage:
     """Screen the parameters, then the staged base fit (:func:`.basefit.fit_base`)."""
     keep, held = screen_parameters(space, data, opts.max_se)
@@ -790,6 +828,23 @@ def motion_only_parameters(after: ModelState, use_lift: bool) -> dict[str, str]:
     return named
 
 
+def scale_free_parameters(state: ModelState) -> dict[str, str]:
+    """With one iron path, the parameters of :data:`.model.SINGLE_IRON_SCALE`: named, their
+    intervals dropped (only N^2 A_gap, N A_core and N (mu_r - 1) are fixed by the data)."""
+    if state.space.iron != "single":
+        return {}
+    out = {}
+    for name in SINGLE_IRON_SCALE:
+        if name in state.fit.names:
+            state.fit.ci95.pop(name, None)
+            state.fit.se_rel.pop(name, None)
+            out[name] = ("one iron path: the turns and the areas scale out together (N s, "
+                         "A_gap / s^2, A_core / s, (mu_r - 1) / s give the same current, flux "
+                         "linkage and force); only N^2 A_gap, N A_core and N (mu_r - 1) are "
+                         "fixed: no interval")
+    return out
+
+
 def unexplained_reason(d: Diagnosis, added: Sequence[str],
                        partial: CandidateResult | None = None) -> str:
     """'' when the held-out residual is white and no candidate explained part of it, else why
@@ -830,7 +885,7 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
     note = interval_note(after.fit)
     if note:
         notes = notes + [note]
-    not_identified = dict(base.not_identified)
+    not_identified = dict(base.not_identified) | scale_free_parameters(after)
     for name, side in base.on_bound.items():
         if name in after.fit.names and name not in after.fit.ci95:
             not_identified[name] = f"on its {side} bound after widening the box (no interval)"
