@@ -177,3 +177,31 @@ def test_current_only_names_every_parameter_far_off_the_truth(current_only0):
     assert d["parameters"]["coil.n_turns"].get("ci95") is None
     for name in ("mechanics.mass_kg", "mechanics.f_preload_N"):
         assert name in d["not_identified"] and "through the motion" in d["not_identified"][name]
+
+
+def test_the_magnetic_description_is_chosen_on_the_held_out_events(tmp_path):
+    """Injector 223 (the benchmark's hysteresis #2 without its hysteresis; Froehlich-Kennelly
+    steel on one iron path). Its static psi-i points, a few hundred samples at the two stops,
+    chose the paper's three arctan materials, whose base fit left held-out current and lift
+    1.49x / 1.15x the noise (SSE/n 1.38 in training); with one iron path and the knee the
+    same base fit reaches 1.15x / 1.04x (1.04). The base fit must be run with each
+    description and the held-out events must choose."""
+    seed = 223
+    inj = truth_injector.draw_injector(seed, sense_stage=True).injector
+    specs = [truth_injector.on_grid(s, 100e3) for s in truth_injector.draw_events(inj, 12, seed)]
+    path = tmp_path / "twin223.csv"
+    truth_injector.write_case(path, inj, specs, seed,
+                              traces=truth_injector.simulate_events(inj, specs))
+    data = prepare([path], [], OPTIONS, 20.0)
+    space, _ = initialise_space(data, OPTIONS)
+    assert space.magnetic_variant == "paper"
+    assert set(space.magnetic_alternatives) == {"single", "single-knee"}
+    with Progress(False) as progress:
+        base = fit_paper_model(space, data, OPTIONS, progress)
+    sse = base.starts["held_out_sse_per_sample_by_description"]
+    assert set(sse) == {"paper", "single", "single-knee"}
+    chosen = base.state.space.magnetic_variant
+    assert chosen != "paper" and sse[chosen] == min(sse.values())
+    assert sse[chosen] < 0.8 * sse["paper"], sse
+    assert base.state.diagnosis.current_ratio < 1.3
+    assert any(f"chosen: {chosen}" in n for n in base.notes)

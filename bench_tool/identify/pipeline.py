@@ -420,6 +420,7 @@ def fit_paper_model(space: ModelSpace, data: LoopData, opts: IdentifyOptions,
         if sse[v] < (1 - DESCRIPTION_GAIN) * sse[chosen]:
             chosen = v
     best = fitted[chosen]
+    best.starts["held_out_sse_per_sample_by_description"] = sse
     best.notes.append(
         f"magnetic description chosen on the held-out events after a base fit with each "
         f"(the static psi-i fit chose {space.magnetic_variant}): held-out SSE/n "
