@@ -367,7 +367,8 @@ def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
     b = d.get("base_fit") or {}
     row["base_fit"] = {k: b.get(k) for k in (
         "starts_tried", "retried", "sse_per_sample", "far_from_noise", "short_sse_per_sample_min",
-        "short_sse_per_sample_median", "short_sse_per_sample_max", "wall_s", "cpu_s")}
+        "short_sse_per_sample_median", "short_sse_per_sample_max", "wall_s", "cpu_s",
+        "cpu_s_all_descriptions", "held_out_sse_per_sample_by_description")}
     row["magnetics"] = " | ".join(n for n in d["notes"] if n.startswith("magnetic description"))
     return row
 
@@ -483,8 +484,9 @@ def _foreign_summary(rows: list[dict], total_s: float) -> dict:
         "current_only_right_named": judged["right"],
         "max_case_s": max((r["wall_s"] for r in rows), default=0.0),
         "max_case_cpu_s": max((r["cpu_s"] for r in rows), default=0.0),
-        "max_base_fit_cpu_s": max((r.get("base_fit", {}).get("cpu_s") or 0.0 for r in rows),
-                                  default=0.0),
+        # with every magnetic description fitted, the base stage is all of them
+        "max_base_fit_cpu_s": max((b.get("cpu_s_all_descriptions") or b.get("cpu_s") or 0.0
+                                   for b in (r.get("base_fit", {}) for r in rows)), default=0.0),
         "base_fit_far_from_noise": sum(bool(r.get("base_fit", {}).get("far_from_noise"))
                                        for r in free),
         "base_fit_retried": sum(bool(r.get("base_fit", {}).get("retried")) for r in rows),

@@ -421,6 +421,10 @@ def fit_paper_model(space: ModelSpace, data: LoopData, opts: IdentifyOptions,
             chosen = v
     best = fitted[chosen]
     best.starts["held_out_sse_per_sample_by_description"] = sse
+    # the base stage's cost is every description's fit, not only the chosen one's
+    for key in ("wall_s", "cpu_s"):
+        best.starts[f"{key}_all_descriptions"] = sum(st.starts.get(key, 0.0)
+                                                     for st in fitted.values())
     best.notes.append(
         f"magnetic description chosen on the held-out events after a base fit with each "
         f"(the static psi-i fit chose {space.magnetic_variant}): held-out SSE/n "
