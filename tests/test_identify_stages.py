@@ -291,6 +291,24 @@ def test_current_only_with_model_error_judges_with_the_held_share():
     assert motion_only_parameters(state, use_lift=True) == {}
 
 
+def test_current_only_with_one_iron_path_names_the_mechanics_even_at_the_noise():
+    """One iron path leaves the magnetic circuit's scale free; without lift nothing fixes
+    the motion's amplitude either (the benchmark's current-only #4: held-out current 1.10x
+    the noise, stroke +126 %, mass -81 %, spring -80 %): the mechanics are named at the
+    noise too, and with lift they are not."""
+    space = make_space()
+    space.use_single_iron(knee=True)
+    names = ("coil.r20_ohm", "mechanics.mass_kg", "mechanics.k_spring_N_per_m")
+    fit = SimpleNamespace(names=names, values=dict(space.values), se_rel={}, se_data={})
+    state = SimpleNamespace(space=space, fit=fit, diagnosis=_diag(0.98, None))
+    motion = motion_only_parameters(state, use_lift=False)
+    assert set(motion) == {"mechanics.mass_kg", "mechanics.k_spring_N_per_m"}
+    assert "one iron path" in motion["mechanics.mass_kg"]
+    assert motion_only_parameters(state, use_lift=True) == {}
+    space.iron = "paper"
+    assert motion_only_parameters(state, use_lift=False) == {}
+
+
 def test_initialise_uses_only_training_samples(foreign_file):
     """Masked-out samples (a time split's held-out third) do not enter the start values."""
     data = prepare([foreign_file], (), IdentifyOptions(), 20.0)

@@ -814,22 +814,31 @@ def lift_only_parameters(after: ModelState, use_lift: bool) -> dict[str, str]:
 
 
 def motion_only_parameters(after: ModelState, use_lift: bool) -> dict[str, str]:
-    """Without lift and with the model's error showing (:func:`model_error_shows`): the
-    fitted mechanical parameters, name -> why. The current sees them only through the
-    motion (the back-EMF and the inductance's change with the gap), computed by the
-    magnetic model the held-out residual says is not right; they take up its error."""
-    if not model_error_shows(after, use_lift):
+    """Without lift, the fitted mechanical parameters, name -> why, where the model's error
+    shows (:func:`model_error_shows`) or the model has one iron path. The current sees them
+    only through the motion (the back-EMF and the inductance's change with the gap),
+    computed by a magnetic model the held-out residual says is not right, or whose scale
+    is free (:data:`.model.SINGLE_IRON_SCALE`) while no lift fixes the stroke: measured on
+    the benchmark's current-only #4, one iron path brought the held-out current to 1.10x the
+    noise with the stroke +126 %, the mass -81 % and the spring -80 % off."""
+    if use_lift:
+        return {}
+    if model_error_shows(after, use_lift):
+        why = (f"current only, held-out current {after.diagnosis.current_ratio:.2g}x its noise "
+               "(the model is not exact): seen only through the motion's imprint on the "
+               "current, i.e. through the magnetic model, whose error it takes up")
+    elif after.space.iron == "single":
+        why = ("current only with one iron path: seen only through the motion's imprint on "
+               "the current, whose amplitude neither a lift record nor the magnetic circuit's "
+               "scale fixes")
+    else:
         return {}
     named = {}
     for name in after.fit.names:
         if after.space.specs[name].group == "mechanical":
             se = after.fit.se_data.get(name, after.fit.se_rel.get(name))
-            named[name] = (f"current only, held-out current {after.diagnosis.current_ratio:.2g}x "
-                           "its noise (the model is not exact): seen only through the motion's "
-                           "imprint on the current, i.e. through the magnetic model, whose error "
-                           "it takes up" + (f"; its standard error from the data alone "
-                                            f"({100 * se:.2g} %) assumes the model is right"
-                                            if se is not None else ""))
+            named[name] = why + (f"; its standard error from the data alone ({100 * se:.2g} %) "
+                                 "assumes the model is right" if se is not None else "")
     return named
 
 
