@@ -843,20 +843,14 @@ def motion_only_parameters(after: ModelState, use_lift: bool) -> dict[str, str]:
 
 
 def scale_free_parameters(state: ModelState) -> dict[str, str]:
-    """With one iron path, the parameters of :data:`.model.SINGLE_IRON_SCALE`: named, their
-    intervals dropped (only N^2 A_gap, N A_core and N (mu_r - 1) are fixed by the data)."""
+    """With one iron path, the fitted parameters of :data:`.model.SINGLE_IRON_SCALE`, name ->
+    why (only N^2 A_gap, N A_core and N (mu_r - 1) are fixed by the data)."""
     if state.space.iron != "single":
         return {}
-    out = {}
-    for name in SINGLE_IRON_SCALE:
-        if name in state.fit.names:
-            state.fit.ci95.pop(name, None)
-            state.fit.se_rel.pop(name, None)
-            out[name] = ("one iron path: the turns and the areas scale out together (N s, "
-                         "A_gap / s^2, A_core / s, (mu_r - 1) / s give the same current, flux "
-                         "linkage and force); only N^2 A_gap, N A_core and N (mu_r - 1) are "
-                         "fixed: no interval")
-    return out
+    why = ("one iron path: the turns and the areas scale out together (N s, A_gap / s^2, "
+           "A_core / s, (mu_r - 1) / s give the same current, flux linkage and force); only "
+           "N^2 A_gap, N A_core and N (mu_r - 1) are fixed: no interval")
+    return {name: why for name in SINGLE_IRON_SCALE if name in state.fit.names}
 
 
 def unexplained_reason(d: Diagnosis, added: Sequence[str],
@@ -899,7 +893,11 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
     note = interval_note(after.fit)
     if note:
         notes = notes + [note]
-    not_identified = dict(base.not_identified) | scale_free_parameters(after)
+    scale_free = scale_free_parameters(after)
+    for name in scale_free:        # an interval along a scale the data do not see says nothing
+        after.fit.ci95.pop(name, None)
+        after.fit.se_rel.pop(name, None)
+    not_identified = dict(base.not_identified) | scale_free
     for name, side in base.on_bound.items():
         if name in after.fit.names and name not in after.fit.ci95:
             not_identified[name] = f"on its {side} bound after widening the box (no interval)"
