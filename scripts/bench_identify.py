@@ -143,7 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         "target_s": TARGET_S, "fit_within_target": t_fit <= TARGET_S,
         # the loop's own base fit (several starts, on its training events)
         "identify_base_fit": {k: result.base_fit.get(k) for k in (
-            "starts_tried", "retried", "sse_per_sample", "wall_s", "cpu_s")},
+            "starts_tried", "retried", "sse_per_sample", "wall_s", "cpu_s",
+            "wall_s_all_descriptions", "cpu_s_all_descriptions",
+            "held_out_sse_per_sample_by_description")},
     }
     print(f"fit of {ns.events} events ({n_samples} samples at 100 kHz, {len(res.names)} free "
           f"parameters): {t_fit:.1f} s ({res.nfev} evaluations, {res.njev} Jacobians) — target "
@@ -153,6 +155,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{', '.join(result.added_effects) or 'nothing'}; its base fit from "
           f"{b['starts_tried']} starts: {b['wall_s']} s ({b['cpu_s']} s CPU), SSE/n "
           f"{b['sse_per_sample']:.3g}")
+    if b["wall_s_all_descriptions"] is not None:
+        print("  with every magnetic description fitted (held-out SSE/n "
+              + ", ".join(f"{v} {e:.3g}" for v, e in b["held_out_sse_per_sample_by_description"].items())
+              + f"): base stage {b['wall_s_all_descriptions']:.1f} s "
+              f"({b['cpu_s_all_descriptions']:.1f} s CPU)")
     if ns.out:
         ns.out.parent.mkdir(parents=True, exist_ok=True)
         ns.out.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
