@@ -375,7 +375,8 @@ def _run_foreign_case(case: dict, events: int, tmp: Path) -> dict:
     row["base_fit"] = {k: b.get(k) for k in (
         "starts_tried", "retried", "sse_per_sample", "far_from_noise", "short_sse_per_sample_min",
         "short_sse_per_sample_median", "short_sse_per_sample_max", "wall_s", "cpu_s",
-        "cpu_s_all_descriptions", "held_out_sse_per_sample_by_description")}
+        "wall_s_all_descriptions", "cpu_s_all_descriptions",
+        "held_out_sse_per_sample_by_description")}
     row["magnetics"] = " | ".join(n for n in d["notes"] if n.startswith("magnetic description"))
     return row
 
