@@ -195,7 +195,7 @@ def test_the_magnetic_description_is_chosen_on_the_held_out_events(tmp_path):
     data = prepare([path], [], OPTIONS, 20.0)
     space, _ = initialise_space(data, OPTIONS)
     assert space.magnetic_variant == "paper"
-    assert set(space.magnetic_alternatives) == {"single", "single-knee"}
+    assert set(space.magnetic_descriptions) == {"paper", "single", "single-knee"}
     with Progress(False) as progress:
         base = fit_paper_model(space, data, OPTIONS, progress)
     sse = base.starts["held_out_sse_per_sample_by_description"]

@@ -353,7 +353,7 @@ def choose_magnetics(space: ModelSpace, setups, masks, val_setups, val_masks, si
     # the static points are a few hundred samples at two stops: the dynamic fit has the
     # last word on the description (measured: SSE/n 1.38 with the one chosen here, 1.04
     # with another, on an injector of the benchmark)
-    space.magnetic_alternatives = {v: d for v, d in descriptions.items() if v != variant}
+    space.magnetic_descriptions = descriptions
     table = "; ".join(f"{v}: {tr:.3g} (train) / {va:.3g} (held out)" for v, _, _, tr, va in rows)
     return [f"magnetic description from {pts.i_A.size} psi-i points at the two stops, static "
             f"current error in noise levels: {table}; chosen: {variant} ("
@@ -458,11 +458,8 @@ def _kept_if_better(space: ModelSpace, setups: Sequence[EventSetup], masks: Sequ
     if trial.iron == space.iron and set(trial.specs) == set(space.specs):
         what = "the values before the static psi-i fit" if kept else "the static psi-i fit"
         space.alternative_starts[what] = loser
-    # every description the step fitted stays a candidate of the dynamic fit
-    space.magnetic_alternatives = {
-        v: d for v, d in trial.magnetic_alternatives.items() if v != space.magnetic_variant}
-    if trial.magnetic_variant != space.magnetic_variant and not kept:
-        space.magnetic_alternatives[trial.magnetic_variant] = trial.magnetics()
+    # kept or not, every description the step fitted stays a candidate of the base fit
+    space.magnetic_descriptions = trial.magnetic_descriptions
     if not kept:
         return [notes[0] + "; not kept: the start values before it fit the training events "
                            "better (kept as a further start of the base fit)"]

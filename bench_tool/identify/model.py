@@ -306,10 +306,10 @@ class ModelSpace:
     #: shape settings of added effects (effect -> keyword -> value, e.g. the hysteron's
     #: ``width_Wb``): chosen when the effect is tested (:mod:`.pipeline`), not fitted
     effect_shapes: dict[str, dict[str, float]] = field(default_factory=dict)
-    #: the magnetic descriptions the data's static psi-i fit gave but did not choose
-    #: (variant -> description): the base fit is run with them too when the chosen one
-    #: leaves the held-out data above the noise (:func:`.pipeline.fit_paper_model`)
-    magnetic_alternatives: dict[str, MagneticDescription] = field(default_factory=dict)
+    #: every magnetic description the data's static psi-i fit gave (variant -> description):
+    #: the base fit is run with the others too when this space's leaves the held-out data
+    #: above the noise (:func:`.pipeline.fit_paper_model`)
+    magnetic_descriptions: dict[str, MagneticDescription] = field(default_factory=dict)
 
     @property
     def voltage_driven(self) -> bool:
@@ -321,7 +321,7 @@ class ModelSpace:
                           self.preset, list(self.notes), self.drive, self.iron,
                           {k: dict(v) for k, v in self.alternative_starts.items()},
                           {k: dict(v) for k, v in self.effect_shapes.items()},
-                          dict(self.magnetic_alternatives))
+                          dict(self.magnetic_descriptions))
 
     # --- magnetic description
     def use_single_iron(self, knee: bool = False) -> None:

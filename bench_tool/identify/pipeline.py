@@ -400,17 +400,17 @@ def fit_paper_model(space: ModelSpace, data: LoopData, opts: IdentifyOptions,
                     progress: Progress) -> BaseStage:
     """The base fit (:func:`fit_description`) with the magnetic description the static
     psi-i fit chose; where that leaves the held-out data above the noise, with each
-    other description of :attr:`.model.ModelSpace.magnetic_alternatives` too, and the
+    other description of :attr:`.model.ModelSpace.magnetic_descriptions` too, and the
     one with the lowest held-out SSE is kept (a richer one of
     :data:`.initial.MAGNETIC_VARIANTS` only when it cuts it by :data:`DESCRIPTION_GAIN`)."""
     stage = fit_description(space, data, opts, progress)
-    if _at_noise(stage.state.diagnosis) or not space.magnetic_alternatives:
+    others = {v: d for v, d in space.magnetic_descriptions.items() if v != space.magnetic_variant}
+    if _at_noise(stage.state.diagnosis) or not others:
         return stage
     fitted = {space.magnetic_variant: stage}
-    for variant, desc in space.magnetic_alternatives.items():
+    for variant, desc in others.items():
         alt = space.copy()
         alt.set_magnetics(desc)
-        alt.magnetic_alternatives = {}
         fitted[variant] = fit_description(alt, data, opts, progress)
     sse = {v: st.state.val_residual.sse / max(st.state.val_residual.n, 1)
            for v, st in fitted.items()}
@@ -890,14 +890,14 @@ def report(data: LoopData, base: BaseStage, search: Search, notes: list[str],
     before, after = search.before, search.current
     for state in (before, after):
         with_considered(state, data)
+        for name in scale_free_parameters(state):
+            # an interval along a scale the data do not see says nothing
+            state.fit.ci95.pop(name, None)
+            state.fit.se_rel.pop(name, None)
     note = interval_note(after.fit)
     if note:
         notes = notes + [note]
-    scale_free = scale_free_parameters(after)
-    for name in scale_free:        # an interval along a scale the data do not see says nothing
-        after.fit.ci95.pop(name, None)
-        after.fit.se_rel.pop(name, None)
-    not_identified = dict(base.not_identified) | scale_free
+    not_identified = dict(base.not_identified) | scale_free_parameters(after)
     for name, side in base.on_bound.items():
         if name in after.fit.names and name not in after.fit.ci95:
             not_identified[name] = f"on its {side} bound after widening the box (no interval)"
